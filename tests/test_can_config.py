@@ -259,7 +259,7 @@ def test_emulate_on_a_non_can_config_is_exit_2() -> None:
 def test_velocity_limit_beyond_what_the_velocity_signal_carries_is_refused(tmp_path: Path) -> None:
     # 22-bit encoders: J{j}_VELOCITY (int16 x 16 counts/s) tops out at 0.785 rad/s,
     # so a 10 rad/s limit could never trip; a reading would sit at the rail.
-    from ffotsmc_cli.backends.can_hw import CanArm
+    from ffotsmc_cli.plants.can.arm import CanArm
 
     exp = _parse(can_config().replace("counts_per_rev = 262144", "counts_per_rev = 4194304"), tmp_path)
     with pytest.raises(ConfigError) as err:
@@ -301,7 +301,7 @@ def test_signal_mapping_is_checked_when_the_codec_is_built(
 ) -> None:
     """Not at the first send, inside the loop: a cantools KeyError there, or two
     joints silently driven by one frame."""
-    from ffotsmc_cli.backends.can_hw import ArmCodec
+    from ffotsmc_cli.plants.can.arm import ArmCodec
 
     exp = _parse(can_config(extra_plant=table), tmp_path)
     with pytest.raises(ConfigError) as err:
@@ -311,8 +311,8 @@ def test_signal_mapping_is_checked_when_the_codec_is_built(
 
 
 def test_unmapped_feedback_signal_is_fine_for_the_loop_not_for_the_emulator(tmp_path: Path) -> None:
-    from ffotsmc_cli.backends.can_hw import ArmCodec
-    from ffotsmc_cli.emulator import Emulator
+    from ffotsmc_cli.plants.can.arm import ArmCodec
+    from ffotsmc_cli.plants.can.emulator import Emulator
 
     exp = _parse(can_config(extra_plant='[plant.signals]\ncounter = ""'), tmp_path)
     ArmCodec.from_config(exp.plant)  # decoding ignores J{j}_COUNTER: every frame is fresh
@@ -350,7 +350,7 @@ def test_emulate_refuses_a_real_arms_bus_unless_told(tmp_path: Path) -> None:
 def test_emulator_bus_receive_error_ends_its_run_with_the_error(tmp_path: Path) -> None:
     """A bus that fails under the standalone emulator: stats.error, no exception
     (``ffotsmc emulate`` prints it as one line, exit 1)."""
-    from ffotsmc_cli.emulator import Emulator
+    from ffotsmc_cli.plants.can.emulator import Emulator
 
     exp = _parse(can_config(emulate="in_process = false"), tmp_path)
     em = Emulator.from_config(exp.plant, exp.run.sample_time_s)

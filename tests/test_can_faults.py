@@ -18,12 +18,12 @@ import numpy as np
 import pytest
 
 from conftest import cli, write_config
-from ffotsmc_cli.backends.can_hw import ArmCodec, JointMap
-from ffotsmc_cli.build import make_controller
+from ffotsmc_cli.plants.can.arm import ArmCodec, JointMap
+from ffotsmc_cli.run.setup import make_controller
 from ffotsmc_cli.config import ConfigError, load_experiment
-from ffotsmc_cli.emulator import Emulator
-from ffotsmc_cli.log import read_log
-from ffotsmc_cli.rt_loop import run_hardware
+from ffotsmc_cli.plants.can.emulator import Emulator
+from ffotsmc_cli.logs import read_log
+from ffotsmc_cli.run.realtime import run_hardware
 from test_can_config import can_config
 from test_can_path import check_log_is_complete
 

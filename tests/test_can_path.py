@@ -20,12 +20,12 @@ import numpy as np
 import pytest
 
 from conftest import cli, emulated_iiwa_text, write_config
-from ffotsmc_cli.backends.can_hw import ArmCodec, CanArm, JointMap
-from ffotsmc_cli.build import make_controller
+from ffotsmc_cli.plants.can.arm import ArmCodec, CanArm, JointMap
+from ffotsmc_cli.run.setup import make_controller
 from ffotsmc_cli.config import load_experiment
-from ffotsmc_cli.emulator import MAX_CATCH_UP, Emulator
-from ffotsmc_cli.log import read_log
-from ffotsmc_cli.rt_loop import run_hardware, timing_stats
+from ffotsmc_cli.plants.can.emulator import MAX_CATCH_UP, Emulator
+from ffotsmc_cli.logs import read_log
+from ffotsmc_cli.run.realtime import run_hardware, timing_stats
 from test_can_config import can_config
 
 TIMING_KEYS = (
@@ -310,6 +310,6 @@ def test_emulator_catch_up_stamps_the_periods_it_simulated(tmp_path: Path) -> No
 def test_the_log_writer_has_its_compressor_loaded_before_the_loop() -> None:
     """No import inside the loop: lz4.frame is imported with the log module (its
     first import costs milliseconds, most of a 2 ms period)."""
-    code = "import sys, ffotsmc_cli.log; print('lz4.frame' in sys.modules)"
+    code = "import sys, ffotsmc_cli.logs; print('lz4.frame' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "True"

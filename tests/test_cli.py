@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from conftest import PAPER_FIG3, ROOT, cli, write_config
 from ffotsmc_cli.cli import app
-from ffotsmc_cli.log import read_log
+from ffotsmc_cli.logs import read_log
 
 runner = CliRunner()
 
@@ -285,10 +285,10 @@ def test_sigint_stops_a_comparison_and_starts_no_further_run(tmp_path, fig3_text
 def test_a_crash_in_the_loop_is_logged_as_crashed_and_never_ranked(tmp_path, fig3_text):
     """An unexpected error inside the loop (here: a plant that fails at sample 300)
     closes the log as "crashed"; compare shows the run as failed, not as a result."""
-    from ffotsmc_cli.analysis import table_from_logs
-    from ffotsmc_cli.backends import siso
+    from ffotsmc_cli.analysis.mae import table_from_logs
+    from ffotsmc_cli.plants import siso
     from ffotsmc_cli.config import load_experiment
-    from ffotsmc_cli.loop import run_experiment
+    from ffotsmc_cli.run.lockstep import run_experiment
 
     class FailingPlant(siso.SisoPlant):
         def apply(self, tau):  # noqa: ANN001

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from ffotsmc_cli import paper
-from ffotsmc_cli.controller import (
+from ffotsmc_cli.control import paper
+from ffotsmc_cli.control.controller import (
     PAPER_ORDER,
     VARIANTS,
     Gains,
@@ -205,7 +205,7 @@ def test_torque_limit_is_honoured_and_the_observer_sees_the_applied_input():
 def test_fig3_siso_ffotsmcspo_has_the_smallest_error():
     """Section 4.1 / Fig. 3 on the plant (36): all five stable; FFOTSMCSPO has the
     fewest errors, FOTSMCSPO the next (the claims the paper makes of Fig. 3)."""
-    from ffotsmc_cli.backends.siso import SisoPlant, sine
+    from ffotsmc_cli.plants.siso import SisoPlant, sine
 
     mae = {}
     for name, orders in VARIANTS.items():
@@ -237,9 +237,9 @@ def test_bad_orders_and_gains_are_rejected():
 @pytest.mark.parametrize("name", ["paper-robot/ffotsmcspo", "can/paper-robot"])
 def test_shipped_paper_robot_configs_hold_the_papers_numbers(name):
     """configs/*paper-robot* are sections 2.1 and 4.2.1 to the digit."""
-    from ffotsmc_cli.build import make_gains
+    from ffotsmc_cli.run.setup import make_gains
     from ffotsmc_cli.config import load_experiment
-    from ffotsmc_cli.resources import resolve_config
+    from ffotsmc_cli.config.builtin import resolve_config
 
     exp, _ = load_experiment(resolve_config(name))
     g = make_gains(exp)

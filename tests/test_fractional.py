@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.special import binom, gamma
 
-from ffotsmc_cli.fractional import PAPER_MEMORY, GLDerivative, gl_derivative, gl_weights
+from ffotsmc_cli.control.fractional import PAPER_MEMORY, GLDerivative, gl_derivative, gl_weights
 
 
 def test_weights_match_gamma_form_of_eq_34():

@@ -11,10 +11,10 @@ import pytest
 from typer.testing import CliRunner
 
 from conftest import ROOT
-from ffotsmc_cli.backends.pybullet_sim import from_config
+from ffotsmc_cli.plants.pybullet import from_config
 from ffotsmc_cli.cli import app
 from ffotsmc_cli.config import parse_experiment
-from ffotsmc_cli.identify import fit, identify, joint_frequencies
+from ffotsmc_cli.run.identify import fit, identify, joint_frequencies
 from test_pybullet import WHEEL_INERTIA, wheels_urdf
 
 runner = CliRunner()

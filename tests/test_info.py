@@ -11,8 +11,8 @@ import numpy as np
 from typer.testing import CliRunner
 
 from ffotsmc_cli.cli import app
-from ffotsmc_cli.log import JOINT_SIGNALS, LogWriter, read_log
-from ffotsmc_cli.resources import configs_dir
+from ffotsmc_cli.logs import JOINT_SIGNALS, LogWriter, read_log
+from ffotsmc_cli.config.builtin import configs_dir
 
 runner = CliRunner()
 H = 0.002

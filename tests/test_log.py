@@ -24,7 +24,7 @@ import pytest
 from typer.testing import CliRunner
 
 from ffotsmc_cli.cli import app
-from ffotsmc_cli.log import (
+from ffotsmc_cli.logs import (
     CONFIG_ATTACHMENT,
     JOINT_SIGNALS,
     JOINT_STATE_SCHEMA,
@@ -39,7 +39,7 @@ from ffotsmc_cli.log import (
     read_log,
     schema_dtype,
 )
-from ffotsmc_cli.resources import configs_dir
+from ffotsmc_cli.config.builtin import configs_dir
 
 runner = CliRunner()
 START_NS = 1_750_000_000_123_456_789
@@ -271,7 +271,7 @@ def ffotsmc_cmd() -> list[str]:
 
 
 def rerun_cmd() -> str:
-    from ffotsmc_cli.replay import rerun_executable
+    from ffotsmc_cli.viewer.replay import rerun_executable
 
     return rerun_executable()
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from ffotsmc_cli.observer import (
+from ffotsmc_cli.control.observer import (
     SlidingPerturbationObserver,
     SPOGains,
     continuous_poles,

@@ -17,10 +17,10 @@ import pytest
 from typer.testing import CliRunner
 
 from conftest import ROOT
-from ffotsmc_cli.backends.pybullet_sim import PyBulletArm, from_config, p
+from ffotsmc_cli.plants.pybullet import PyBulletArm, from_config, p
 from ffotsmc_cli.cli import app
 from ffotsmc_cli.config import ConfigError, parse_experiment
-from ffotsmc_cli.config_sim import DEFAULT_URDF, IIWA_EE_LINK, IIWA_JOINTS, resolve_urdf
+from ffotsmc_cli.config.pybullet import DEFAULT_URDF, IIWA_EE_LINK, IIWA_JOINTS, resolve_urdf
 
 H = 0.002
 URDF = resolve_urdf(DEFAULT_URDF)

@@ -26,9 +26,9 @@ import pytest
 from typer.testing import CliRunner
 
 from ffotsmc_cli.cli import app
-from ffotsmc_cli.log import LogWriter, read_log
-from ffotsmc_cli.replay import grpc_url, rerun_executable
-from ffotsmc_cli.resources import builtin_configs, configs_dir
+from ffotsmc_cli.logs import LogWriter, read_log
+from ffotsmc_cli.viewer.replay import grpc_url, rerun_executable
+from ffotsmc_cli.config.builtin import builtin_configs, configs_dir
 
 runner = CliRunner()
 H = 0.002

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from ffotsmc_cli.backends.siso import SisoPlant, constant, sine, step
+from ffotsmc_cli.plants.siso import SisoPlant, constant, sine, step
 
 M, C, H = 6.7, 2400.0, 0.002
 

@@ -1,0 +1,1 @@
+"""What a run's numbers mean: MAE tables (eq. (37)), timing statistics, figures, ``info``."""

@@ -1,0 +1,218 @@
+"""``ffotsmc info``: what a run log holds and how the run went, without a viewer.
+
+:func:`summarize` turns a :class:`~ffotsmc_cli.log.RunLog` into plain data (also
+the ``--json`` output); :func:`render_info` prints it for a terminal. Times in
+the timing block are per tick: period and jitter (period against the
+sample grid, rt_loop.period_jitter) in ms/us,
+controller compute time in us; MAE is eq. (37) per joint (deg or mm) and per
+Cartesian axis (mm), over the samples in the file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import numpy as np
+
+from ffotsmc_cli.analysis.mae import mae_deg_mm
+from ffotsmc_cli.logs import RunLog
+
+#: How each end status reads to a person.
+STATUS_TEXT = {
+    "completed": "completed",
+    "interrupted": "interrupted",
+    "diverged": "diverged",
+    "safety_stop": "safety stop",
+    "crashed": "crashed",
+    "truncated": "truncated",
+}
+
+
+def _stats(values: np.ndarray, scale: float) -> dict[str, float] | None:
+    v = values[np.isfinite(values)] * scale
+    if not v.size:
+        return None
+    return {
+        "mean": float(v.mean()),
+        "p50": float(np.percentile(v, 50)),
+        "p99": float(np.percentile(v, 99)),
+        "max": float(v.max()),
+        "min": float(v.min()),
+    }
+
+
+def timing_stats(log: RunLog) -> dict[str, Any]:
+    """Loop timing: period (ms), jitter (us, as the loop defines it), compute time (us), overruns."""
+    d = log.data
+    out: dict[str, Any] = {}
+    h = log.sample_time_s
+    # The first tick has no predecessor; its period is the nominal h by construction.
+    period = d["period_s"][1:] if d["period_s"].size > 1 else d["period_s"]
+    out["period_ms"] = _stats(period, 1e3)
+    if math.isfinite(h) and period.size:
+        from ffotsmc_cli.run.realtime import period_jitter  # the loop's definition: against (k_i - k_{i-1}) h
+
+        out["jitter_us"] = _stats(period_jitter(d["period_s"], d["k"], h), 1e6)
+    out["compute_us"] = _stats(d["compute_s"], 1e6)
+    fb = d["feedback_age_s"]
+    if fb.size and np.any(fb[np.isfinite(fb)] != 0):
+        out["feedback_age_ms"] = _stats(fb, 1e3)
+    out["overruns"] = int(np.count_nonzero(d["overrun"]))
+    return out
+
+
+def mae_rows(log: RunLog) -> dict[str, float]:
+    """Eq. (37) over the finite samples (a diverged run's last tick is not finite)."""
+    e = log.data["e"]
+    if not e.size:
+        return {}
+    ok = np.isfinite(e).all(axis=1)
+    ee_err = None
+    if log.has_ee:
+        ee_err = (log.data["ee"] - log.data["ee_d"])[ok]
+    return mae_deg_mm(e[ok], log.revolute, log.joint_names, ee_err)
+
+
+def how_it_ended(log: RunLog) -> dict[str, Any]:
+    """Status, reason and the file's completeness, in words and fields."""
+    end = log.end or {}
+    status = log.status
+    reason = end.get("reason", "")
+    if log.end is None and log.truncated:
+        reason = (
+            "the log was never closed (the process was killed or crashed); "
+            f"read up to its last complete chunk: {log.truncation}"
+        )
+    elif log.truncated:
+        reason = (reason + "; " if reason else "") + f"file not closed completely ({log.truncation})"
+    return {
+        "status": status,
+        "text": STATUS_TEXT.get(status, status),
+        "reason": reason,
+        "truncated": log.truncated,
+    }
+
+
+def summarize(log: RunLog) -> dict[str, Any]:
+    """Everything ``info`` reports, as JSON-ready data."""
+    m = log.meta
+    planned = m.get("planned_samples")
+    wall = (log.end or {}).get("wall_s")
+    try:
+        wall_s = float(wall) if wall is not None else None
+    except ValueError:
+        wall_s = None
+    duration = log.duration_s
+    return {
+        "file": str(log.path),
+        "run": m.get("name", "?"),
+        "config": m.get("config", ""),
+        "config_attached": log.config_text is not None,
+        "variant": log.variant,
+        "plant": m.get("plant", "?"),
+        "version": m.get("version", "?"),
+        "git_revision": m.get("git_revision", "?"),
+        "started_utc": m.get("started_utc", ""),
+        "sample_time_s": log.sample_time_s,
+        "samples": log.samples,
+        "planned_samples": int(planned) if planned and planned.isdigit() else None,
+        "duration_s": duration,
+        "wall_s": wall_s,
+        "real_time_factor": duration / wall_s if wall_s else None,
+        "joints": log.joint_names,
+        "revolute": log.revolute,
+        "urdf": m.get("urdf"),
+        "end": how_it_ended(log),
+        "topics": {
+            t: {"messages": c, "schema": log.topic_schemas.get(t, "?")}
+            for t, c in sorted(log.topic_counts.items())
+        },
+        "file_bytes": log.file_size,
+        "chunks": log.chunks,
+        "timing": timing_stats(log),
+        "mae": mae_rows(log),
+    }
+
+
+def _num(v: float | None, fmt: str = ".4g") -> str:
+    return "-" if v is None or not math.isfinite(v) else format(v, fmt)
+
+
+def render_info(s: dict[str, Any]) -> str:
+    """The summary as aligned text lines."""
+    lines: list[str] = []
+
+    def row(key: str, value: str) -> None:
+        lines.append(f"{key:<13}{value}")
+
+    row("file", s["file"])
+    row("run", f"{s['run']} ({s['variant']}, plant {s['plant']})")
+    cfg = s["config"] or "(not recorded)"
+    row("config", cfg + ("" if s["config_attached"] else " [no config.toml attached]"))
+    rev = s["git_revision"]
+    row("version", f"ffotsmc {s['version']}, git {rev[:12] if rev not in ('?', 'unknown') else rev}")
+    if s["started_utc"]:
+        row("started", s["started_utc"])
+    end = s["end"]
+    row("ended", end["text"] + (f": {end['reason']}" if end["reason"] else ""))
+    if end["truncated"]:
+        row("", "TRUNCATED: the file stops early; everything below is what it holds")
+    planned = f" of {s['planned_samples']} planned" if s["planned_samples"] is not None else ""
+    h = s["sample_time_s"]
+    row("samples", f"{s['samples']}{planned}" + (f" at h = {h * 1e3:g} ms" if math.isfinite(h) else ""))
+    dur = f"{s['duration_s']:.3f} s of control time"
+    if s["wall_s"]:
+        dur += f", {s['wall_s']:.3f} s wall (real-time factor {s['real_time_factor']:.1f}x)"
+    row("duration", dur)
+    row("joints", ", ".join(s["joints"]))
+    if s["urdf"]:
+        row("urdf", s["urdf"])
+    row("file size", f"{s['file_bytes'] / 1e6:.2f} MB in {s['chunks']} chunks")
+    for i, (topic, t) in enumerate(s["topics"].items()):
+        row("topics" if i == 0 else "", f"{topic}  {t['messages']} messages  ({t['schema']})")
+    tm = s["timing"]
+    for key, label in (
+        ("period_ms", "period ms"),
+        ("jitter_us", "jitter us"),
+        ("compute_us", "compute us"),
+        ("feedback_age_ms", "fb age ms"),
+    ):
+        st = tm.get(key)
+        if st:
+            row(
+                label,
+                f"mean {_num(st['mean'])}  p50 {_num(st['p50'])}  p99 {_num(st['p99'])}  "
+                f"max {_num(st['max'])}",
+            )
+    row("overruns", str(tm.get("overruns", 0)))
+    for name, v in s["mae"].items():
+        unit = "mm" if name in ("x", "y", "z") else ("deg" if _revolute_row(s, name) else "mm")
+        row(f"MAE {name}", f"{_num(v, '.6g')} {unit}")
+    return "\n".join(lines) + "\n"
+
+
+def _revolute_row(s: dict[str, Any], row: str) -> bool:
+    # mae_deg_mm names joint rows joint1..N; their units follow the joint kinds.
+    kinds = s.get("revolute")
+    if not kinds or not row.startswith("joint"):
+        return True
+    j = int(row[5:]) - 1
+    return kinds[j] if 0 <= j < len(kinds) else True
+
+
+def info_json(log: RunLog) -> str:
+    """The summary as strict JSON (NaN and inf as null)."""
+    return json.dumps(_finite(summarize(log)), indent=2, allow_nan=False) + "\n"
+
+
+def _finite(obj: Any) -> Any:
+    """NaN/inf -> None, so the JSON output is strict JSON."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_finite(v) for v in obj]
+    return obj

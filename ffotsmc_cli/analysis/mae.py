@@ -1,0 +1,212 @@
+"""MAE tables (eq. (37)) and rankings of controller variants.
+
+MAE = sum_k |e(k)| / n over the n samples of a run, per joint (degrees for a
+revolute joint, mm for a prismatic one) and per Cartesian axis of the end
+effector (mm), as in the paper's Table 2.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from dataclasses import dataclass
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+CARTESIAN_ROWS = ("x", "y", "z")
+
+
+def mae_deg_mm(
+    errors: NDArray[np.float64],
+    revolute: Sequence[bool],
+    joint_names: Sequence[str] | None = None,
+    ee_errors: NDArray[np.float64] | None = None,
+) -> dict[str, float]:
+    """Eq. (37) per joint (rows joint1..jointN) and per Cartesian axis (x, y, z).
+
+    ``errors`` is (samples, n_joints) in rad (revolute) or m (prismatic);
+    ``ee_errors`` is (samples, 3) in m. Rows with no samples are NaN.
+    """
+    out: dict[str, float] = {}
+    n = errors.shape[1] if errors.ndim == 2 else 0
+    for j in range(n):
+        scale = math.degrees(1.0) if revolute[j] else 1000.0
+        col = errors[:, j]
+        out[f"joint{j + 1}"] = float(np.mean(np.abs(col)) * scale) if col.size else math.nan
+    if ee_errors is not None:
+        for i, axis in enumerate(CARTESIAN_ROWS):
+            col = ee_errors[:, i]
+            col = col[np.isfinite(col)]
+            out[axis] = float(np.mean(np.abs(col)) * 1000.0) if col.size else math.nan
+    return out
+
+
+@dataclass
+class MaeTable:
+    """MAE per row (joint or axis) and column (variant or run)."""
+
+    columns: list[str]
+    rows: list[str]
+    values: dict[str, dict[str, float]]  # column -> row -> value
+    units: dict[str, str]  # row -> "deg" | "mm"
+    notes: list[str]
+
+    def best(self, row: str) -> str | None:
+        vals = {c: self.values[c].get(row, math.nan) for c in self.columns}
+        vals = {c: v for c, v in vals.items() if math.isfinite(v)}
+        return min(vals, key=vals.get) if vals else None  # type: ignore[arg-type]
+
+    def ranking(self) -> list[str]:
+        """Columns best first: by mean rank over rows, ties by geometric-mean MAE ratio.
+
+        A column that diverged (no finite value in a row) ranks last in that row.
+        """
+        mean_rank: dict[str, float] = {c: 0.0 for c in self.columns}
+        log_ratio: dict[str, float] = {c: 0.0 for c in self.columns}
+        for row in self.rows:
+            vals = [(self.values[c].get(row, math.nan), c) for c in self.columns]
+            finite = sorted((v, c) for v, c in vals if math.isfinite(v))
+            best = finite[0][0] if finite else math.nan
+            ranked = [c for _, c in finite] + [c for v, c in vals if not math.isfinite(v)]
+            for r, c in enumerate(ranked):
+                mean_rank[c] += r / max(len(self.rows), 1)
+                v = self.values[c].get(row, math.nan)
+                if math.isfinite(v) and best > 0:
+                    log_ratio[c] += math.log(v / best)
+                elif not math.isfinite(v):
+                    log_ratio[c] += 1e9
+        return sorted(self.columns, key=lambda c: (mean_rank[c], log_ratio[c]))
+
+    def to_json(self) -> dict:
+        return {
+            "units": {r: self.units[r] for r in self.rows},
+            "mae": {c: {r: _json_num(self.values[c].get(r)) for r in self.rows} for c in self.columns},
+            "best": {r: self.best(r) for r in self.rows},
+            "ranking": self.ranking(),
+            "notes": self.notes,
+        }
+
+
+def _json_num(v: float | None) -> float | None:
+    return None if v is None or not math.isfinite(v) else v
+
+
+def build_table(
+    results: dict[str, dict[str, float]],
+    revolute: Sequence[bool] | None = None,
+    notes: list[str] | None = None,
+) -> MaeTable:
+    """A table from column -> (row -> MAE); rows ordered joints first, then x, y, z."""
+    columns = list(results)
+    seen: list[str] = []
+    for vals in results.values():
+        for r in vals:
+            if r not in seen:
+                seen.append(r)
+    joints = sorted((r for r in seen if r.startswith("joint")), key=lambda r: int(r[5:]))
+    cart = [r for r in CARTESIAN_ROWS if r in seen]
+    rows = joints + cart
+    units = {}
+    for r in joints:
+        j = int(r[5:]) - 1
+        units[r] = "deg" if revolute is None or j >= len(revolute) or revolute[j] else "mm"
+    for r in cart:
+        units[r] = "mm"
+    return MaeTable(columns, rows, results, units, list(notes or []))
+
+
+def _fmt(v: float | None) -> str:
+    if v is None or not math.isfinite(v):
+        return "failed"  # diverged or crashed; the table's notes say which
+    return f"{v:.5g}" if v >= 1e-3 else f"{v:.4e}"
+
+
+def render(table: MaeTable, fmt: str) -> str:
+    """Render as ``table`` (plain text for terminals), ``markdown``, ``csv`` or ``json``."""
+    if fmt == "json":
+        return json.dumps(table.to_json(), indent=2)
+    ranking = table.ranking()
+    if fmt == "csv":
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(["row", "unit", *table.columns, "best"])
+        for r in table.rows:
+            w.writerow(
+                [
+                    r,
+                    table.units[r],
+                    *(_csv_num(table.values[c].get(r)) for c in table.columns),
+                    table.best(r) or "",
+                ]
+            )
+        return buf.getvalue()
+    header = ["", "unit", *table.columns]
+    lines_rows = []
+    for r in table.rows:
+        best = table.best(r)
+        cells = []
+        for c in table.columns:
+            s = _fmt(table.values[c].get(r))
+            cells.append(f"**{s}**" if fmt == "markdown" and c == best else (s + " *" if c == best else s))
+        lines_rows.append([r, table.units[r], *cells])
+    if fmt == "markdown":
+        out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+        out += ["| " + " | ".join(row) + " |" for row in lines_rows]
+        out.append("")
+        out.append("Best of each row in bold. Ranking (best first): " + " < ".join(ranking))
+    else:
+        widths = [max(len(str(x)) for x in col) for col in zip(header, *lines_rows, strict=False)]
+        fmt_row = lambda row: "  ".join(str(x).rjust(w) for x, w in zip(row, widths, strict=False))  # noqa: E731
+        out = [fmt_row(header), fmt_row(["-" * w for w in widths])]
+        out += [fmt_row(row) for row in lines_rows]
+        out.append("")
+        out.append("* best of the row. Ranking (best first): " + " < ".join(ranking))
+    for note in table.notes:
+        out.append(f"note: {note}")
+    return "\n".join(out) + "\n"
+
+
+def _csv_num(v: float | None) -> str:
+    return "" if v is None or not math.isfinite(v) else repr(v)
+
+
+#: End statuses whose errors are not a result to rank (shown as "failed").
+FAILED_STATUSES = ("diverged", "crashed")
+
+
+def mae_for_table(status: str, mae: dict[str, float]) -> dict[str, float]:
+    """A run's MAE rows as a table shows them: NaN ("failed") for a failed run."""
+    return {r: math.nan for r in mae} if status in FAILED_STATUSES else mae
+
+
+def table_from_logs(paths: Sequence[str]) -> MaeTable:
+    """The MAE table of finished (or truncated) logs, one column each."""
+    from ffotsmc_cli.logs import read_log
+
+    results: dict[str, dict[str, float]] = {}
+    notes: list[str] = []
+    revolute = None
+    names = set()
+    for p in paths:
+        log = read_log(p)
+        col = log.variant
+        if col in results:
+            col = f"{log.variant} ({log.path.stem})"
+        e = log.data["e"]
+        ee_err = log.data["ee"] - log.data["ee_d"] if log.has_ee else None
+        if log.status != "completed":
+            notes.append(f"{col}: run {log.status}, {log.samples} samples ({log.path.name})")
+        mae = mae_deg_mm(e, log.revolute, log.joint_names, ee_err)
+        results[col] = mae_for_table(log.status, mae)
+        revolute = revolute or log.revolute
+        names.add((log.meta.get("name", "?"), log.samples))
+    if len(names) > 1:
+        notes.append(
+            "the logs are not of the same experiment/length: "
+            + ", ".join(f"{n} ({s} samples)" for n, s in sorted(names))
+        )
+    return build_table(results, revolute, notes)

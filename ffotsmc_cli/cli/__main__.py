@@ -1,0 +1,3 @@
+from ffotsmc_cli.cli.app import main
+
+main()

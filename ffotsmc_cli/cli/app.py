@@ -1,0 +1,296 @@
+"""The ``ffotsmc`` command line. Thin: parse, load, call the library, print."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import typer
+
+from ffotsmc_cli import __version__
+from ffotsmc_cli.cli.common import EXIT_BAD_INPUT, EXIT_RUN_FAILED
+from ffotsmc_cli.cli.common import fail as _fail
+from ffotsmc_cli.cli.common import load as _load
+from ffotsmc_cli.cli.common import with_path as _with_path
+
+app = typer.Typer(
+    name="ffotsmc",
+    help="Run, log and compare the paper's SPO sliding-mode controllers at 2 ms.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+def _variants_arg(spec: str) -> list[str]:
+    from ffotsmc_cli.control.controller import PAPER_ORDER, canonical_variant
+
+    if spec.strip().lower() == "all":
+        return list(PAPER_ORDER)
+    try:
+        names = [canonical_variant(v) for v in spec.split(",") if v.strip()]
+    except ValueError as exc:
+        raise _fail(f"--variants: {exc}") from None
+    if not names:
+        raise _fail(f"--variants: no variant given ({spec!r}); use 'all' or a comma list")
+    return names
+
+
+def _print_summary(res) -> None:  # noqa: ANN001
+    typer.echo(f"run        {res.name} ({res.variant})")
+    typer.echo(f"status     {res.status}{': ' + res.reason if res.reason else ''}")
+    typer.echo(f"samples    {res.samples} of {res.planned_samples} at h = {res.h * 1e3:g} ms")
+    typer.echo(f"duration   {res.duration_s:.3f} s of control time")
+    typer.echo(f"wall time  {res.wall_s:.3f} s (real-time factor {res.real_time_factor:.1f}x)")
+    for row, v in res.mae.items():
+        unit = "mm" if row in ("x", "y", "z") else "deg"
+        typer.echo(f"MAE {row:7s}{v:.6g} {unit}")
+    for key, v in res.timing.items():
+        typer.echo(f"timing {key:20s}{v:.6g}")
+    typer.echo(f"log        {res.log_path}")
+
+
+@app.command()
+def run(
+    config: str | None = typer.Argument(
+        None, help="Experiment TOML file or built-in config name (default: the built-in default)."
+    ),
+    log: Path | None = typer.Option(None, "--log", help="Write the MCAP log here."),
+    variant: str | None = typer.Option(None, "--variant", help="Override controller.variant."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    dry_run: bool = typer.Option(
+        False, "--dry-run", help="Hardware only: read feedback and compute, never send commands."
+    ),
+    gui: bool = typer.Option(False, "--gui", help="PyBullet only: open the GUI (needs a display)."),
+) -> None:
+    """Run one experiment and record every tick to an MCAP file."""
+    from ffotsmc_cli.config import ConfigError
+    from ffotsmc_cli.control.controller import canonical_variant
+    from ffotsmc_cli.run.lockstep import run_experiment
+
+    path, exp, text = _load(config)
+    if variant is not None:
+        try:
+            variant = canonical_variant(variant)
+            exp.controller.orders_for(variant)
+        except (ValueError, ConfigError) as exc:
+            raise _fail(f"--variant: {exc}") from None
+    if gui:
+        if exp.plant.type != "pybullet":
+            raise _fail('--gui: only for plant.type = "pybullet"')
+        exp = exp.model_copy(update={"plant": exp.plant.model_copy(update={"gui": True})})
+    try:
+        if exp.plant.type == "can":
+            from ffotsmc_cli.run.realtime import run_hardware
+
+            res = run_hardware(
+                exp,
+                text,
+                variant=variant,
+                log_path=log,
+                dry_run=dry_run,
+                progress=None if not quiet else False,
+                config_label=str(path),
+            )
+        else:
+            if dry_run:
+                raise _fail('--dry-run: only for hardware plants (plant.type = "can")')
+            res = run_experiment(
+                exp,
+                text,
+                variant=variant,
+                log_path=log,
+                progress=None if not quiet else False,
+                config_label=str(path),
+            )
+    except ConfigError as exc:
+        raise _fail(_with_path(path, exc)) from None
+    except OSError as exc:
+        raise _fail(f"cannot write log: {exc}", EXIT_RUN_FAILED) from None
+    _print_summary(res)
+    if res.status == "diverged":
+        typer.echo(f"error: run diverged: {res.reason}; log valid up to there: {res.log_path}", err=True)
+        raise typer.Exit(EXIT_RUN_FAILED)
+    if res.status == "safety_stop":
+        typer.echo(f"error: safety stop: {res.reason}; log: {res.log_path}", err=True)
+        raise typer.Exit(EXIT_RUN_FAILED)
+    if res.status == "interrupted":
+        raise typer.Exit(130)
+
+
+@app.command()
+def compare(
+    inputs: list[str] = typer.Argument(..., help="One experiment config, or finished .mcap logs."),
+    variants: str = typer.Option("all", "--variants", help="'all' or a comma list (configs only)."),
+    fmt: str = typer.Option("table", "--format", help="table | markdown | csv | json"),
+    out: Path | None = typer.Option(None, "--out", help="Write the table to this file."),
+    log_dir: Path | None = typer.Option(None, "--log-dir", help="Folder for the runs' logs."),
+    jobs: int | None = typer.Option(None, "--jobs", "-j", min=1, help="Parallel runs (default: cores)."),
+    plot: Path | None = typer.Option(
+        None, "--plot", help="Also draw the tracking errors over time to this PNG (Fig. 6 style)."
+    ),
+) -> None:
+    """MAE table (eq. (37)) of several variants on one config, or of finished logs."""
+    from ffotsmc_cli.analysis.mae import build_table, mae_for_table, render, table_from_logs
+    from ffotsmc_cli.config import ConfigError
+    from ffotsmc_cli.logs import LogError
+
+    if fmt not in ("table", "markdown", "csv", "json"):
+        raise _fail(f"--format: expected table, markdown, csv or json, got {fmt!r}")
+    logs = [i for i in inputs if i.endswith(".mcap")]
+    if logs and len(logs) != len(inputs):
+        raise _fail("compare takes either one config or .mcap logs, not both")
+    if logs:
+        try:
+            table = table_from_logs(logs)
+        except LogError as exc:
+            raise _fail(str(exc)) from None
+        log_paths = logs
+    else:
+        if len(inputs) != 1:
+            raise _fail("compare takes one config (with --variants) or several .mcap logs")
+        from ffotsmc_cli.run.lockstep import run_variants
+
+        path, exp, text = _load(inputs[0])
+        names = _variants_arg(variants)
+        try:
+            results = run_variants(exp, text, names, log_dir=log_dir, jobs=jobs, config_label=str(path))
+        except ConfigError as exc:
+            raise _fail(_with_path(path, exc)) from None
+        except OSError as exc:
+            raise _fail(f"cannot write logs: {exc}", EXIT_RUN_FAILED) from None
+        notes = [f"{r.variant}: {r.status} ({r.reason})" for r in results if r.status != "completed"]
+        skipped = [v for v in dict.fromkeys(names) if v not in {r.variant for r in results}]
+        if skipped:
+            notes.append("not run (interrupted): " + ", ".join(skipped))
+        notes.append("logs: " + str(Path(results[0].log_path).parent))
+        table = build_table(
+            {r.variant: mae_for_table(r.status, r.mae) for r in results},
+            results[0].revolute or None,
+            notes,
+        )
+        log_paths = [r.log_path for r in results]
+        if any(r.status == "diverged" for r in results):
+            _emit(render(table, fmt), out)
+            raise _fail("at least one variant diverged (see notes)", EXIT_RUN_FAILED)
+        if skipped or any(r.status == "interrupted" for r in results):
+            _emit(render(table, fmt), out)
+            typer.echo("interrupted: the table holds the partial runs", err=True)
+            raise typer.Exit(130)
+    _emit(render(table, fmt), out)
+    if plot is not None:
+        from ffotsmc_cli.analysis.plots import plot_comparison
+
+        try:
+            plot_comparison(log_paths, plot)
+        except (LogError, OSError) as exc:
+            raise _fail(f"--plot: {exc}", EXIT_RUN_FAILED) from None
+        typer.echo(f"wrote {plot}")
+
+
+def _emit(text: str, out: Path | None) -> None:
+    if out is None:
+        typer.echo(text, nl=False)
+    else:
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(text)
+        except OSError as exc:
+            raise _fail(f"--out: cannot write {out}: {exc}", EXIT_RUN_FAILED) from None
+        typer.echo(f"wrote {out}")
+
+
+@app.command()
+def validate(configs: list[str] = typer.Argument(..., help="Experiment files or built-in names.")) -> None:
+    """Check experiment files; print one line per file, exit 2 if any is invalid."""
+    from ffotsmc_cli.run.setup import make_controller, make_trajectory
+    from ffotsmc_cli.config import ConfigError, load_experiment
+    from ffotsmc_cli.config.builtin import resolve_config
+
+    bad = 0
+    for c in configs:
+        path = resolve_config(c)
+        try:
+            exp, _ = load_experiment(path)
+            traj = make_trajectory(exp)
+            make_controller(exp)
+            if exp.plant.type == "can":  # the arm's safety limits, before it ever moves
+                from ffotsmc_cli.run.setup import duration_s
+                from ffotsmc_cli.run.lockstep import sample_reference
+                from ffotsmc_cli.run.realtime import check_reference
+
+                h = exp.run.sample_time_s
+                ref = sample_reference(traj, round(duration_s(exp, traj) / h), h)
+                check_reference(exp.plant, ref[0], ref[1], h)
+        except ConfigError as exc:
+            typer.echo(f"error: {_with_path(path, exc)}", err=True)
+            bad += 1
+            continue
+        typer.echo(
+            f"ok: {path} ({exp.name}, {exp.plant.type}, "
+            f"{exp.n_joints} joint{'' if exp.n_joints == 1 else 's'}, "
+            f"variant {exp.controller.variant})"
+        )
+    if bad:
+        raise typer.Exit(EXIT_BAD_INPUT)
+
+
+@app.command()
+def configs() -> None:
+    """List the built-in experiment configs (usable by name with run/compare)."""
+    import tomllib
+
+    from ffotsmc_cli.config.builtin import DEFAULT_CONFIG, builtin_configs
+
+    for name, path in builtin_configs().items():
+        try:
+            desc = tomllib.loads(path.read_text()).get("description", "")
+        except (OSError, tomllib.TOMLDecodeError):
+            desc = "(unreadable)"
+        mark = " (default)" if name == DEFAULT_CONFIG else ""
+        typer.echo(f"{name}{mark}\n    {path}\n    {desc.strip().splitlines()[0] if desc else ''}")
+
+
+@app.callback(invoke_without_command=True)
+def _main(
+    version: bool = typer.Option(False, "--version", help="Print the version and exit."),
+) -> None:
+    if version:
+        typer.echo(f"ffotsmc {__version__}")
+        raise typer.Exit(0)
+
+
+def _register_commands() -> None:
+    """Commands that live in modules of their own: identify, emulate, info and replay."""
+    from ffotsmc_cli.cli import emulate, identify, view
+
+    for module in (identify, emulate, view):
+        module.register(app)
+
+
+_register_commands()
+
+
+def main() -> None:
+    """Entry point. Expected failures exit inside the commands with one line; an
+    unexpected exception also becomes one line (set FFOTSMC_DEBUG=1 for the
+    traceback) -- a log being written is closed by the loop before this point."""
+    import os
+
+    try:
+        app()
+    except KeyboardInterrupt:
+        typer.echo("interrupted", err=True)
+        sys.exit(130)
+    except Exception as exc:  # noqa: BLE001 - last resort, see docstring
+        if os.environ.get("FFOTSMC_DEBUG"):
+            raise
+        typer.echo(
+            f"error: internal error: {type(exc).__name__}: {exc} (set FFOTSMC_DEBUG=1 for the traceback)",
+            err=True,
+        )
+        sys.exit(EXIT_RUN_FAILED)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,40 @@
+"""What every command shares: exit codes, the one-line failure, loading a config."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+#: A run that started but failed (diverged, safety stop, cannot write its log).
+EXIT_RUN_FAILED = 1
+#: Bad input: a wrong config, a missing or corrupt file, a bad option.
+EXIT_BAD_INPUT = 2
+#: Stopped by SIGINT (128 + 2), as a shell reports it.
+EXIT_INTERRUPTED = 130
+
+
+def fail(message: str, code: int = EXIT_BAD_INPUT) -> typer.Exit:
+    """Print ``error: message`` on stderr; the caller raises what this returns."""
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(code)
+
+
+def load(config: str | None):  # noqa: ANN201 - (Path, Experiment, str)
+    """Resolve a path or built-in name and load it; a bad config exits 2 with one line."""
+    from ffotsmc_cli.config import ConfigError, load_experiment
+    from ffotsmc_cli.config.builtin import resolve_config
+
+    path = resolve_config(config)
+    try:
+        exp, text = load_experiment(path)
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+    return path, exp, text
+
+
+def with_path(path: Path, exc: Exception) -> str:
+    """A config error found after loading (e.g. while building the controller)
+    names the file too, as the loader's messages do."""
+    text = str(exc)
+    return text if text.startswith(str(path)) else f"{path}: {text}"

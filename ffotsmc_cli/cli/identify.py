@@ -1,0 +1,117 @@
+"""``ffotsmc identify``: the simulation subsystem's command (registered by cli.py)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import typer
+
+from ffotsmc_cli.cli.common import fail as _fail
+
+
+def _floats(spec: str, what: str) -> list[float]:
+    try:
+        return [float(v) for v in spec.replace(" ", "").split(",") if v]
+    except ValueError:
+        raise _fail(f"{what}: expected comma-separated numbers, got {spec!r}") from None
+
+
+def identify_command(
+    config: str = typer.Argument(..., help="Experiment TOML file or built-in config name."),
+    duration: float = typer.Option(
+        40.0, "--duration", help="Length of the excitation (s), all joints at once."
+    ),
+    amplitude_deg: str = typer.Option("8", "--amplitude-deg", help="Multisine peak (deg), one or per joint."),
+    pose_deg: str | None = typer.Option(
+        None, "--pose-deg", help="Identification pose (deg, per joint); default: the trajectory's mean pose."
+    ),
+    bandwidth_hz: float = typer.Option(4.0, "--bandwidth-hz", help="Bandwidth of the excitation PID (Hz)."),
+    delay: int | None = typer.Option(
+        None, "--delay", help="Measurement delay (samples); default: the plant's configured delay, else 0."
+    ),
+    fmt: str = typer.Option("toml", "--format", help="toml (table + snippet) | json"),
+    out: Path | None = typer.Option(None, "--out", help="Also write the TOML snippet to this file."),
+) -> None:
+    """Excite each joint, fit the diagonal Mo, Co of eq. (2) by least squares, print a TOML snippet."""
+    import numpy as np
+
+    from ffotsmc_cli.config import ConfigError, load_experiment
+    from ffotsmc_cli.run.identify import identify
+    from ffotsmc_cli.config.builtin import resolve_config
+
+    if fmt not in ("toml", "json"):
+        raise _fail(f"--format: expected toml or json, got {fmt!r}")
+    for name, v, lo in (("--duration", duration, 0.0), ("--bandwidth-hz", bandwidth_hz, 0.0)):
+        if not (math.isfinite(v) and v > lo):
+            raise _fail(f"{name}: must be a positive number, got {v}")
+    if delay is not None and not 0 <= delay <= 1000:
+        raise _fail(f"--delay: expected 0 ... 1000 samples, got {delay}")
+    amps = _floats(amplitude_deg, "--amplitude-deg")
+    if not amps or any(not (math.isfinite(a) and a > 0) for a in amps):
+        raise _fail(f"--amplitude-deg: positive numbers needed, got {amplitude_deg!r}")
+    path = resolve_config(config)
+    try:
+        exp, _ = load_experiment(path)
+        n = exp.n_joints
+        if len(amps) not in (1, n):
+            raise _fail(f"--amplitude-deg: expected 1 or {n} values, got {len(amps)}")
+        pose = None
+        if pose_deg is not None:
+            vals = _floats(pose_deg, "--pose-deg")
+            if len(vals) != n:
+                raise _fail(f"--pose-deg: expected {n} values (one per joint), got {len(vals)}")
+            pose = [math.radians(v) for v in vals]
+        result = identify(
+            exp,
+            pose=None if pose is None else np.array(pose),
+            amplitude_rad=np.radians(amps if len(amps) > 1 else amps[0]),
+            duration_s=duration,
+            bandwidth_hz=bandwidth_hz,
+            delay_samples=delay,
+        )
+    except ConfigError as exc:
+        raise _fail(str(exc)) from None
+    except FloatingPointError as exc:
+        raise _fail(
+            f"identification failed: {exc}; lower --amplitude-deg or --bandwidth-hz, or give a "
+            "closer Mo guess in the config",
+            1,
+        ) from None
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        raise _fail(f"identification failed: {exc}", 1) from None
+    snippet = result.toml_snippet(str(config))
+    if fmt == "json":
+        typer.echo(
+            json.dumps(
+                {
+                    "pose_rad": result.pose.tolist(),
+                    "amplitude_rad": result.amplitude.tolist(),
+                    "delay_samples": result.delay_samples,
+                    "joints": [
+                        dict(name=nm, **vars(f))
+                        for nm, f in zip(result.joint_names, result.fits, strict=True)
+                    ],
+                    "notes": result.notes,
+                    "toml": snippet,
+                },
+                indent=2,
+            )
+        )
+    else:
+        typer.echo(result.table())
+        for note in result.notes:
+            typer.echo(f"note: {note}")
+        typer.echo(snippet, nl=False)
+    if out is not None:
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(snippet)
+        except OSError as exc:
+            raise _fail(f"--out: cannot write {out}: {exc}", 1) from None
+        typer.echo(f"wrote {out}", err=True)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("identify")(identify_command)

@@ -1,0 +1,331 @@
+"""The experiment file: pydantic models of the TOML config (``extra="forbid"``).
+
+Every key, its unit and its default are documented in ``docs/config.md``. Paths
+inside a config are relative to the config file. Per-joint values are lists of
+length n_joints; a single number (or a one-element list) broadcasts to every joint.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from ffotsmc_cli.config.types import (
+    ConfigError,
+    check_len as _check_len,
+    per_joint as per_joint,  # re-exported: build.py uses config.per_joint
+    FloatList,
+    NonNegativeList,
+    PositiveList,
+    UnitIntervalList,
+    _Model,
+)
+from ffotsmc_cli.control.controller import CUSTOM, VARIANTS, Orders, canonical_variant
+
+
+class RunConfig(_Model):
+    """[run]: timing of the experiment."""
+
+    sample_time_s: float = Field(0.002, gt=0, le=1.0)
+    #: Length of the run. Default: the trajectory's own duration, else 5 s.
+    duration_s: float | None = Field(None, gt=0)
+
+
+# --- plants ---------------------------------------------------------------------
+
+
+class SineDisturbance(_Model):
+    kind: Literal["sine"]
+    amplitude: float = Field(description="N m")
+    frequency_rad_s: float = Field(ge=0, le=1e6)
+    phase_rad: float = 0.0
+
+
+class ConstantDisturbance(_Model):
+    kind: Literal["constant"]
+    value: float
+
+
+class StepDisturbance(_Model):
+    kind: Literal["step"]
+    value: float
+    time_s: float = Field(ge=0)
+
+
+class NoDisturbance(_Model):
+    kind: Literal["none"]
+
+
+Disturbance = Annotated[
+    SineDisturbance | ConstantDisturbance | StepDisturbance | NoDisturbance,
+    Field(discriminator="kind"),
+]
+
+
+class SisoPlantConfig(_Model):
+    """[plant] type = "siso": eq. (36), m x'' + c x' = tau + d(t)."""
+
+    type: Literal["siso"]
+    m: float = Field(6.7, gt=0, description="kg m^2")
+    c: float = Field(2400.0, ge=0, description="kg m^2 / s")
+    x0: float = 0.0
+    v0: float = 0.0
+    substeps: int = Field(5, ge=1, le=10_000)
+    disturbance: Disturbance = Field(default_factory=lambda: NoDisturbance(kind="none"))
+
+    @property
+    def n_joints(self) -> int:
+        return 1
+
+
+from ffotsmc_cli.config.can import CanPlantConfig  # noqa: E402
+from ffotsmc_cli.config.pybullet import CsvTrajectoryConfig, PyBulletPlantConfig, WaypointTrajectoryConfig  # noqa: E402
+
+PlantConfig = Annotated[SisoPlantConfig | PyBulletPlantConfig | CanPlantConfig, Field(discriminator="type")]
+
+
+# --- trajectories ---------------------------------------------------------------
+
+
+class ConstantTrajectory(_Model):
+    """x_d constant (a regulator, as the paper's SISO case with x_d = 0)."""
+
+    type: Literal["constant"]
+    position: FloatList = Field(default_factory=lambda: [0.0])
+
+
+class SineTrajectory(_Model):
+    """x_d = offset + amplitude sin(2 pi frequency t), per joint."""
+
+    type: Literal["sine"]
+    amplitude: FloatList
+    frequency_hz: PositiveList
+    offset: FloatList = Field(default_factory=lambda: [0.0])
+
+
+TrajectoryConfig = Annotated[
+    ConstantTrajectory | SineTrajectory | WaypointTrajectoryConfig | CsvTrajectoryConfig,
+    Field(discriminator="type"),
+]
+
+
+# --- controller -----------------------------------------------------------------
+
+
+class OrdersConfig(_Model):
+    """Fractional orders and exponents of (18), (27); each in (0, 1]."""
+
+    beta: UnitIntervalList
+    alpha: UnitIntervalList
+    r1: UnitIntervalList
+    r2: UnitIntervalList
+
+
+class ControllerConfig(_Model):
+    """[controller]: the law (18), (27), (14) and its per-joint gains."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, populate_by_name=True)
+
+    variant: str = "FFOTSMCSPO"
+    lambda1: PositiveList
+    eta: PositiveList
+    k1: PositiveList
+    k2: PositiveList
+    k3: NonNegativeList
+    Mo: PositiveList
+    Co: NonNegativeList
+    torque_limit: PositiveList | None = None
+    memory: int = Field(50, ge=1, le=100_000)
+    #: Per-variant (beta, alpha, r1, r2) replacing Table 1 for that variant;
+    #: required for variant "custom".
+    orders: dict[str, OrdersConfig] = Field(default_factory=dict)
+
+    @field_validator("variant")
+    @classmethod
+    def _variant(cls, v: str) -> str:
+        return canonical_variant(v)
+
+    @field_validator("orders")
+    @classmethod
+    def _orders_keys(cls, v: dict[str, OrdersConfig]) -> dict[str, OrdersConfig]:
+        return {canonical_variant(k): o for k, o in v.items()}
+
+    def orders_for(self, variant: str) -> Orders:
+        variant = canonical_variant(variant)
+        if variant in self.orders:
+            o = self.orders[variant]
+            return Orders(tuple(o.beta), tuple(o.alpha), tuple(o.r1), tuple(o.r2))
+        if variant == CUSTOM:
+            raise ConfigError("controller.orders.custom: variant 'custom' needs beta, alpha, r1 and r2")
+        return VARIANTS[variant]
+
+
+class ObserverConfig(_Model):
+    """[observer]: SPO (16) gains; unset g1, g2 follow the design rule of (17)."""
+
+    eps: PositiveList = Field(default_factory=lambda: [1e-3])
+    g1: PositiveList | None = None
+    g2: PositiveList | None = None
+
+
+class LogConfig(_Model):
+    """[log]: where the MCAP file goes (relative paths: to the working directory)."""
+
+    dir: str = "logs"
+    chunk_size_bytes: int = Field(256 * 1024, ge=4096, le=64 * 1024 * 1024)
+
+
+class Experiment(_Model):
+    """A whole experiment file."""
+
+    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9._-]+$")
+    description: str = ""
+    run: RunConfig = Field(default_factory=RunConfig)
+    plant: PlantConfig
+    trajectory: TrajectoryConfig = Field(default_factory=lambda: ConstantTrajectory(type="constant"))
+    controller: ControllerConfig
+    observer: ObserverConfig = Field(default_factory=ObserverConfig)
+    log: LogConfig = Field(default_factory=LogConfig)
+
+    @property
+    def n_joints(self) -> int:
+        return self.plant.n_joints
+
+    @model_validator(mode="after")
+    def _run_length_and_integration(self) -> Experiment:
+        h, d = self.run.sample_time_s, self.run.duration_s
+        if d is not None and not h <= d <= 1e7 * h:
+            raise ValueError(
+                f"run.duration_s: must lie between one sample ({h} s) and 1e7 samples "
+                f"({1e7 * h:g} s), given: {d}"
+            )
+        p = self.plant
+        if isinstance(p, SisoPlantConfig) and p.c > 0:
+            # RK4 is stable on the real axis up to lambda dt = 2.785; keep a margin.
+            need = math.ceil(p.c / p.m * h / 2.5)
+            if p.substeps < need:
+                raise ValueError(
+                    f"plant.substeps: RK4 would be unstable for c/m = {p.c / p.m:.4g} 1/s at "
+                    f"h = {h} s; use substeps >= {need}, given: {p.substeps}"
+                )
+        return self
+
+    @model_validator(mode="after")
+    def _per_joint_lengths(self) -> Experiment:
+        n = self.n_joints
+        sections = {
+            "controller": self.controller,
+            "observer": self.observer,
+            "trajectory": self.trajectory,
+        }
+        for sec_name, sec in sections.items():
+            for fname, value in sec:
+                if isinstance(value, list) and value and isinstance(value[0], float):
+                    _check_len(f"{sec_name}.{fname}", value, n)
+        for vname, o in self.controller.orders.items():
+            for fname, value in o:
+                _check_len(f"controller.orders.{vname}.{fname}", value, n)
+        if self.controller.variant == CUSTOM and CUSTOM not in self.controller.orders:
+            raise ValueError(
+                "controller.orders.custom: variant 'custom' needs a [controller.orders.custom] "
+                "table with beta, alpha, r1, r2"
+            )
+        return self
+
+
+# --- loading --------------------------------------------------------------------
+
+
+def _user_loc(loc: tuple, data: Any) -> str:
+    """Dotted path as the user wrote it: drop the tags pydantic inserts for
+    discriminated unions (plant.siso.m -> plant.m) and validator names."""
+    parts: list[str] = []
+    node = data
+    for p in loc:
+        if isinstance(node, dict) and p not in node and any(node.get(tag) == p for tag in ("type", "kind")):
+            continue  # a union tag, not a key
+        if isinstance(p, str) and p.startswith("function-"):
+            continue
+        if isinstance(p, int) and not isinstance(node, list):
+            continue  # a scalar the user wrote, broadcast to a list by the model
+        if isinstance(p, int):
+            parts[-1:] = [f"{parts[-1]}[{p}]"] if parts else [f"[{p}]"]
+        else:
+            parts.append(str(p))
+        if isinstance(node, dict):
+            node = node.get(p)
+        elif isinstance(node, list) and isinstance(p, int) and p < len(node):
+            node = node[p]
+        else:
+            node = None
+    return ".".join(parts)
+
+
+def _format_error(err: dict[str, Any], data: Any = None) -> str:
+    loc = _user_loc(err["loc"], data)
+    msg = err["msg"]
+    if msg.startswith("Value error, "):
+        msg = msg[len("Value error, ") :]
+    typ = err["type"]
+    if typ == "extra_forbidden":
+        return f"{loc}: unknown key"
+    if typ == "missing":
+        return f"{loc}: required key is missing"
+    if typ == "union_tag_invalid":
+        ctx = err.get("ctx", {})
+        key = ctx.get("discriminator", "type").strip("'")
+        return f"{loc}.{key}: unknown value {ctx.get('tag')!r}; expected one of {ctx.get('expected_tags')}"
+    if typ == "union_tag_not_found":
+        ctx = err.get("ctx", {})
+        return f"{loc}: the key {ctx.get('discriminator', 'type')} is missing"
+    if typ == "value_error" and (not loc or msg.startswith(loc.split(".")[0] + ".")):
+        return msg  # our own model-level messages already name the field
+    given = err.get("input")
+    if isinstance(given, float) and not math.isfinite(given):
+        given = str(given)
+    return f"{loc}: {msg} (given: {given!r})"
+
+
+def format_validation_error(exc: ValidationError, data: Any = None) -> str:
+    errors = exc.errors()
+    first = _format_error(errors[0], data)
+    if len(errors) > 1:
+        first += f" [and {len(errors) - 1} more error(s)]"
+    return first
+
+
+def parse_experiment(
+    data: dict[str, Any], source: str = "<config>", base_dir: Path | None = None
+) -> Experiment:
+    """Validate a parsed TOML document. ``base_dir`` resolves relative paths inside
+    it (validators read it from the pydantic context as ``info.context["base_dir"]``)."""
+    try:
+        return Experiment.model_validate(data, context={"base_dir": base_dir or Path.cwd()})
+    except ValidationError as exc:
+        raise ConfigError(f"{source}: {format_validation_error(exc, data)}") from None
+
+
+def load_experiment(path: str | Path) -> tuple[Experiment, str]:
+    """Load and validate a TOML experiment; return it and the file's text.
+
+    Raises :class:`ConfigError` with a one-line message for any problem.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise ConfigError(f"{p}: config file not found")
+    if p.is_dir():
+        raise ConfigError(f"{p}: is a directory, not a config file")
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p}: cannot read config: {exc}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    exp = parse_experiment(data, str(p), p.resolve().parent)
+    return exp, text

@@ -1,0 +1,594 @@
+"""Desired trajectories x_d(t), xdot_d(t), xddot_d(t) for n joints.
+
+A trajectory is sampled once per control period; :meth:`Trajectory.sample`
+returns three arrays of length n_joints (position, velocity, acceleration).
+
+Waypoint files (``[trajectory] type = "waypoints"``)
+----------------------------------------------------
+A TOML file of joint-space waypoints::
+
+    description = "what the motion is"
+    units = "deg"                    # "deg" or "rad": positions, velocities, limits
+
+    [limits]                         # required: the robot's joint limits
+    position_min = [-170, -120, ...] # one per joint (or one number for all)
+    position_max = [170, 120, ...]
+    velocity_max = [85, 85, ...]     # units/s
+    acceleration_max = [...]         # optional, units/s^2
+
+    [[waypoint]]
+    name = "home"                    # optional, used in messages
+    time_s = 0.0                     # arrival time; the first waypoint is at 0
+    position = [0, 30, 0, -60, 0, 90, 0]
+    dwell_s = 1.5                    # optional: stay this long after arriving
+
+    [[waypoint]]
+    name = "pass"
+    time_s = 3.0
+    position = [...]
+    via = true                       # optional: pass through without stopping
+    velocity = [...]                 # optional for a via point (units/s)
+
+Between consecutive waypoints the motion is a quintic polynomial per joint
+with position, velocity and acceleration given at both ends, so x_d, xdot_d and
+xddot_d are continuous everywhere (C2). A waypoint is a rest point (velocity and
+acceleration zero) unless it is marked ``via``; a via point keeps acceleration
+zero and, unless ``velocity`` is given, takes the velocity of the PCHIP rule
+(harmonic mean of the adjacent mean slopes, zero where they change sign), which
+keeps each move free of overshoot in practice. A dwell holds the position.
+The trajectory lasts until the last waypoint's arrival plus its dwell.
+
+Limits are taken from the file itself (the file is written for one robot), not
+from the URDF: the waypoints, and the interpolated motion sampled densely on
+every move, are checked against position, velocity (and acceleration, if
+given) limits on load; a violation is one line naming the file, the waypoint,
+the joint and the value. ``tests/test_configs.py`` checks that the shipped
+files' limits lie inside the URDF's.
+
+CSV files (``[trajectory] type = "csv"``)
+-----------------------------------------
+For users with their own planner: a header row, then one row per sample::
+
+    t,x1,x2,...,xn[,v1,...,vn][,a1,...,an]
+
+``t`` (s, from 0, increasing) is optional when the config gives
+``sample_time_s``; ``x`` are positions, ``v``/``a`` optional velocities and
+accelerations (all n or none), in the config's ``units``. Lines starting with
+``#`` are comments. Missing derivatives are computed by second-order central
+differences (``numpy.gradient``). At the file's sample instants the trajectory
+returns the rows exactly; between them it interpolates linearly. A file of N
+rows spaced dt lasts N dt (the last row holds for its own period).
+"""
+
+from __future__ import annotations
+
+import bisect
+import csv
+import math
+import tomllib
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import Field, ValidationError
+
+from ffotsmc_cli.config.types import ConfigError, FloatList, _Model
+
+if TYPE_CHECKING:
+    from ffotsmc_cli.config.pybullet import LimitsConfig
+
+
+class Trajectory(Protocol):
+    n_joints: int
+    #: Natural length of the trajectory in seconds, or None if unbounded.
+    duration_s: float | None
+
+    def sample(self, t: float) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]: ...
+
+
+class ConstantReference:
+    """x_d constant: a regulator (the paper's SISO case uses x_d = 0)."""
+
+    duration_s = None
+
+    def __init__(self, position: NDArray[np.float64]) -> None:
+        self.x = np.asarray(position, dtype=np.float64).copy()
+        self.n_joints = self.x.size
+        self._zero = np.zeros_like(self.x)
+
+    def sample(self, t: float):
+        return self.x, self._zero, self._zero
+
+
+class SineReference:
+    """x_d = offset + A sin(2 pi f t) per joint, with exact derivatives."""
+
+    duration_s = None
+
+    def __init__(self, amplitude, frequency_hz, offset) -> None:
+        self.a = np.asarray(amplitude, dtype=np.float64)
+        self.w = 2 * math.pi * np.asarray(frequency_hz, dtype=np.float64)
+        self.o = np.asarray(offset, dtype=np.float64)
+        self.n_joints = self.a.size
+
+    def sample(self, t: float):
+        s, c = np.sin(self.w * t), np.cos(self.w * t)
+        return self.o + self.a * s, self.a * self.w * c, -self.a * self.w**2 * s
+
+
+# --- quintic segments -------------------------------------------------------------
+
+
+def quintic_coefficients(
+    p0: NDArray[np.float64],
+    v0: NDArray[np.float64],
+    a0: NDArray[np.float64],
+    p1: NDArray[np.float64],
+    v1: NDArray[np.float64],
+    a1: NDArray[np.float64],
+    T: float,
+) -> NDArray[np.float64]:
+    """Coefficients c (6, n) of p(tau) = sum_i c_i tau^i on [0, T] with the given
+    position, velocity and acceleration at tau = 0 and tau = T (each length n)."""
+    if not T > 0:
+        raise ValueError(f"segment duration must be > 0, got {T}")
+    d = p1 - p0
+    c = np.empty((6, np.size(p0)))
+    c[0], c[1], c[2] = p0, v0, 0.5 * a0
+    T2, T3 = T * T, T**3
+    c[3] = (20 * d - (8 * v1 + 12 * v0) * T - (3 * a0 - a1) * T2) / (2 * T3)
+    c[4] = (-30 * d + (14 * v1 + 16 * v0) * T + (3 * a0 - 2 * a1) * T2) / (2 * T3 * T)
+    c[5] = (12 * d - 6 * (v1 + v0) * T - (a0 - a1) * T2) / (2 * T3 * T2)
+    return c
+
+
+class PiecewiseQuintic:
+    """x_d(t) from polynomial pieces of degree <= 5, continuous in acceleration.
+
+    ``starts`` are the piece start times (the first is 0), ``coeffs`` (pieces, 6, n)
+    the coefficients in local time tau = t - start. Before 0 and after the end
+    the trajectory holds its end points (zero velocity and acceleration).
+    """
+
+    def __init__(self, starts: list[float], coeffs: NDArray[np.float64], duration_s: float) -> None:
+        self.starts = [float(s) for s in starts]
+        self.coeffs = np.ascontiguousarray(coeffs, dtype=np.float64)
+        self.n_joints = self.coeffs.shape[2]
+        self.duration_s = float(duration_s)
+        last = self.coeffs[-1]
+        T = self.duration_s - self.starts[-1]
+        self._end = np.array(
+            [sum(last[i] * T**i for i in range(6)), np.zeros(self.n_joints), np.zeros(self.n_joints)]
+        )
+        self._start = np.array([self.coeffs[0, 0], np.zeros(self.n_joints), np.zeros(self.n_joints)])
+
+    def _basis(self, tau: float) -> list[list[float]]:
+        t2 = tau * tau
+        t3 = t2 * tau
+        t4 = t3 * tau
+        return [
+            [1.0, tau, t2, t3, t4, t4 * tau],
+            [0.0, 1.0, 2 * tau, 3 * t2, 4 * t3, 5 * t4],
+            [0.0, 0.0, 2.0, 6 * tau, 12 * t2, 20 * t3],
+        ]
+
+    def sample(self, t: float):
+        if t <= 0.0:
+            out = self._start
+        elif t >= self.duration_s:
+            out = self._end
+        else:
+            i = bisect.bisect_right(self.starts, t) - 1
+            # One (3, 6) @ (6, n) product gives position, velocity and acceleration.
+            out = np.array(self._basis(t - self.starts[i])) @ self.coeffs[i]
+        return out[0], out[1], out[2]
+
+    def sample_many(self, ts: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(3, len(ts), n): x_d, xdot_d, xddot_d at every time in ``ts``."""
+        ts = np.asarray(ts, dtype=np.float64)
+        out = np.empty((3, ts.size, self.n_joints))
+        for k, t in enumerate(ts):
+            x, v, a = self.sample(float(t))
+            out[0, k], out[1, k], out[2, k] = x, v, a
+        return out
+
+
+# --- waypoint files ------------------------------------------------------------------
+
+
+class _Waypoint(_Model):
+    name: str = ""
+    time_s: float = Field(ge=0)
+    position: list[float]
+    dwell_s: float = Field(0.0, ge=0)
+    via: bool = False
+    velocity: list[float] | None = None
+
+
+class _Limits(_Model):
+    position_min: FloatList
+    position_max: FloatList
+    velocity_max: FloatList
+    acceleration_max: FloatList | None = None
+
+
+class _WaypointFile(_Model):
+    description: str = ""
+    units: Literal["deg", "rad"]
+    limits: _Limits
+    waypoint: list[_Waypoint] = Field(min_length=2)
+
+
+def _per_joint(value: list[float], n: int, where: str) -> NDArray[np.float64]:
+    if len(value) == 1:
+        return np.full(n, float(value[0]))
+    if len(value) != n:
+        raise ConfigError(f"{where}: expected 1 or {n} values (one per joint), got {len(value)}: {value}")
+    return np.asarray(value, dtype=np.float64)
+
+
+def _wp_label(i: int, wp: _Waypoint) -> str:
+    return f"waypoint {i + 1}" + (f" ({wp.name!r})" if wp.name else "")
+
+
+def _pchip_velocity(m_prev: NDArray[np.float64], m_next: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Velocity at a via point: harmonic mean of the adjacent mean slopes, zero
+    where they differ in sign (the PCHIP rule, Fritsch & Carlson)."""
+    same = m_prev * m_next > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        hm = 2.0 / (1.0 / m_prev + 1.0 / m_next)
+    return np.where(same, hm, 0.0)
+
+
+def load_waypoints(path: str | Path, n_joints: int, time_scale: float = 1.0) -> PiecewiseQuintic:
+    """Read and check a waypoint file (format in the module docstring).
+
+    Raises :class:`ConfigError` (one line naming the file, the waypoint and the value).
+    """
+    from ffotsmc_cli.config import format_validation_error
+
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: trajectory file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p}: cannot read trajectory: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    try:
+        f = _WaypointFile.model_validate(data)
+    except ValidationError as exc:
+        msg = format_validation_error(exc, data)
+        # pydantic counts list items from 0; the file's reader counts waypoints from 1.
+        msg = _renumber_waypoint(msg)
+        raise ConfigError(f"{p}: {msg}") from None
+    n = n_joints
+    scale = math.pi / 180.0 if f.units == "deg" else 1.0
+    u = f.units
+    lim = f.limits
+    lo = _per_joint(lim.position_min, n, f"{p}: limits.position_min")
+    hi = _per_joint(lim.position_max, n, f"{p}: limits.position_max")
+    vmax = _per_joint(lim.velocity_max, n, f"{p}: limits.velocity_max")
+    amax = (
+        None
+        if lim.acceleration_max is None
+        else _per_joint(lim.acceleration_max, n, f"{p}: limits.acceleration_max")
+    )
+    if np.any(lo >= hi):
+        j = int(np.argmax(lo >= hi))
+        raise ConfigError(
+            f"{p}: limits: joint {j + 1} position_min {lo[j]:g} is not below position_max {hi[j]:g}"
+        )
+    for name, arr in (("velocity_max", vmax), ("acceleration_max", amax)):
+        if arr is not None and np.any(arr <= 0):
+            raise ConfigError(f"{p}: limits.{name}: must be > 0, got {arr.tolist()}")
+
+    wps = f.waypoint
+    pos = []
+    for i, wp in enumerate(wps):
+        where = f"{p}: {_wp_label(i, wp)}"
+        if len(wp.position) != n:
+            raise ConfigError(
+                f"{where}: position: expected {n} values (one per joint), "
+                f"got {len(wp.position)}: {wp.position}"
+            )
+        q = np.asarray(wp.position, dtype=np.float64)
+        out = (q < lo) | (q > hi)
+        if out.any():
+            j = int(np.argmax(out))
+            raise ConfigError(
+                f"{where}: joint {j + 1} position {q[j]:g} {u} is outside the limits "
+                f"[{lo[j]:g}, {hi[j]:g}] {u}"
+            )
+        if wp.via and wp.dwell_s > 0:
+            raise ConfigError(
+                f"{where}: a via point passes through without stopping; dwell_s must be 0, got {wp.dwell_s:g}"
+            )
+        if wp.velocity is not None and not wp.via:
+            raise ConfigError(
+                f"{where}: velocity is only for via points (set via = true), it is a rest point"
+            )
+        if i == 0 and wp.time_s != 0:
+            raise ConfigError(f"{where}: the first waypoint must be at time_s = 0, got {wp.time_s:g}")
+        if i > 0:
+            prev = wps[i - 1]
+            leave = prev.time_s + prev.dwell_s
+            if not wp.time_s > leave:
+                raise ConfigError(
+                    f"{where}: time_s {wp.time_s:g} s must be after {_wp_label(i - 1, prev)} is left "
+                    f"(time_s + dwell_s = {leave:g} s)"
+                )
+        if (i == 0 or i == len(wps) - 1) and wp.via:
+            raise ConfigError(f"{where}: the first and the last waypoint must be rest points (via = false)")
+        pos.append(q)
+
+    # Times in seconds (scaled), positions in file units until the end.
+    arrive = [wp.time_s * time_scale for wp in wps]
+    leave = [(wp.time_s + wp.dwell_s) * time_scale for wp in wps]
+    vel = [np.zeros(n) for _ in wps]
+    for i in range(1, len(wps) - 1):
+        wp = wps[i]
+        if not wp.via:
+            continue
+        if wp.velocity is not None:
+            vel[i] = _per_joint(wp.velocity, n, f"{p}: {_wp_label(i, wp)}: velocity")
+        else:
+            m_prev = (pos[i] - pos[i - 1]) / (arrive[i] - leave[i - 1])
+            m_next = (pos[i + 1] - pos[i]) / (arrive[i + 1] - leave[i])
+            vel[i] = _pchip_velocity(m_prev, m_next)
+        over = np.abs(vel[i]) > vmax
+        if over.any():
+            j = int(np.argmax(over))
+            raise ConfigError(
+                f"{p}: {_wp_label(i, wp)}: joint {j + 1} velocity {vel[i][j]:.4g} {u}/s exceeds "
+                f"velocity_max {vmax[j]:g} {u}/s"
+            )
+
+    zero = np.zeros(n)
+    starts: list[float] = []
+    coeffs: list[NDArray[np.float64]] = []
+    for i in range(len(wps)):
+        if i > 0:
+            T = arrive[i] - leave[i - 1]
+            c = quintic_coefficients(pos[i - 1], vel[i - 1], zero, pos[i], vel[i], zero, T)
+            _check_move(
+                c, T, lo, hi, vmax, amax, f"{p}: {_wp_label(i, wps[i])}", _wp_label(i - 1, wps[i - 1]), u
+            )
+            starts.append(leave[i - 1])
+            coeffs.append(c)
+        if leave[i] > arrive[i] or i == len(wps) - 1:
+            hold = np.zeros((6, n))
+            hold[0] = pos[i]
+            starts.append(arrive[i])
+            coeffs.append(hold)
+    duration = leave[-1]
+    if duration <= arrive[-1]:
+        # No final dwell: the last piece is a zero-length hold; drop it.
+        starts.pop()
+        coeffs.pop()
+    C = np.stack(coeffs) * scale
+    return PiecewiseQuintic(starts, C, duration)
+
+
+def _renumber_waypoint(msg: str) -> str:
+    import re
+
+    return re.sub(r"\bwaypoint(?:\.|\[)(\d+)\]?", lambda m: f"waypoint[{int(m.group(1)) + 1}]", msg)
+
+
+def _check_move(
+    c: NDArray[np.float64],
+    T: float,
+    lo: NDArray[np.float64],
+    hi: NDArray[np.float64],
+    vmax: NDArray[np.float64],
+    amax: NDArray[np.float64] | None,
+    where: str,
+    prev: str,
+    u: str,
+) -> None:
+    """Check one quintic move on a dense grid (401 points over its duration)."""
+    tau = np.linspace(0.0, T, 401)
+    powers = tau[:, None] ** np.arange(6)
+    p = powers @ c
+    dp = (powers[:, :5] * np.arange(1, 6)) @ c[1:]
+    ddp = (powers[:, :4] * np.array([2.0, 6.0, 12.0, 20.0])) @ c[2:]
+    tol = 1e-9
+    for j in range(c.shape[1]):
+        pj = p[:, j]
+        if pj.max() > hi[j] + tol or pj.min() < lo[j] - tol:
+            worst = pj.max() if pj.max() > hi[j] + tol else pj.min()
+            raise ConfigError(
+                f"{where}: on the move from {prev}, joint {j + 1} position reaches {worst:.4g} {u}, outside "
+                f"the limits [{lo[j]:g}, {hi[j]:g}] {u}"
+            )
+        peak = float(np.abs(dp[:, j]).max())
+        if peak > vmax[j] * (1 + tol):
+            raise ConfigError(
+                f"{where}: on the move from {prev}, joint {j + 1} velocity reaches {peak:.4g} {u}/s "
+                f"and exceeds velocity_max {vmax[j]:g} {u}/s (make the move longer)"
+            )
+        if amax is not None:
+            peak = float(np.abs(ddp[:, j]).max())
+            if peak > amax[j] * (1 + tol):
+                raise ConfigError(
+                    f"{where}: on the move from {prev}, joint {j + 1} acceleration reaches {peak:.4g} "
+                    f"{u}/s^2 and exceeds acceleration_max {amax[j]:g} {u}/s^2 (make the move longer)"
+                )
+
+
+# --- CSV files ---------------------------------------------------------------------
+
+
+class SampledTrajectory:
+    """x_d, xdot_d, xddot_d given at sample times (a CSV file); linear in between."""
+
+    def __init__(
+        self, t: NDArray[np.float64], x: NDArray[np.float64], v: NDArray[np.float64], a: NDArray[np.float64]
+    ) -> None:
+        self.t = np.asarray(t, dtype=np.float64)
+        self.data = np.stack([x, v, a])  # (3, N, n)
+        self.n_joints = x.shape[1]
+        N = self.t.size
+        last_dt = self.t[-1] - self.t[-2] if N > 1 else 1.0
+        self.duration_s = float(self.t[-1] + last_dt)
+        dts = np.diff(self.t)
+        self._dt = float(dts[0]) if N > 1 and np.allclose(dts, dts[0], rtol=1e-9, atol=1e-12) else None
+        self._zero = np.zeros(self.n_joints)
+
+    def sample(self, t: float):
+        d = self.data
+        if self._dt is not None:
+            f = t / self._dt
+            i = int(round(f))
+            if abs(f - i) < 1e-6 and 0 <= i < self.t.size:
+                return d[0, i], d[1, i], d[2, i]
+        if t <= self.t[0]:
+            return d[0, 0], d[1, 0], d[2, 0]
+        if t >= self.t[-1]:
+            return d[0, -1], d[1, -1], d[2, -1]
+        i = int(np.searchsorted(self.t, t, side="right")) - 1
+        w = (t - self.t[i]) / (self.t[i + 1] - self.t[i])
+        out = d[:, i] + w * (d[:, i + 1] - d[:, i])
+        return out[0], out[1], out[2]
+
+
+def load_csv(
+    path: str | Path,
+    n_joints: int,
+    units: str = "rad",
+    sample_time_s: float | None = None,
+    limits: LimitsConfig | None = None,
+) -> SampledTrajectory:
+    """Read and check a CSV trajectory (format in the module docstring)."""
+    p = Path(path)
+    n = n_joints
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: trajectory file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p}: cannot read trajectory: {exc}") from None
+    lines = [
+        (i + 1, ln)
+        for i, ln in enumerate(text.splitlines())
+        if ln.strip() and not ln.lstrip().startswith("#")
+    ]
+    if not lines:
+        raise ConfigError(f"{p}: empty CSV file (a header row and at least one sample are needed)")
+    header_no, header_line = lines[0]
+    header = [h.strip() for h in next(csv.reader([header_line]))]
+    xs = [f"x{j + 1}" for j in range(n)]
+    vs = [f"v{j + 1}" for j in range(n)]
+    as_ = [f"a{j + 1}" for j in range(n)]
+    known = {"t", *xs, *vs, *as_}
+    unknown = [h for h in header if h not in known]
+    if unknown:
+        raise ConfigError(
+            f"{p}:{header_no}: unknown column {unknown[0]!r}; expected t, x1..x{n}, "
+            f"optionally v1..v{n}, a1..a{n}"
+        )
+    dup = sorted({h for h in header if header.count(h) > 1})
+    if dup:
+        raise ConfigError(f"{p}:{header_no}: repeated column {dup[0]!r}")
+    missing = [h for h in xs if h not in header]
+    if missing:
+        raise ConfigError(f"{p}:{header_no}: missing position column {missing[0]!r} (need x1..x{n})")
+    for group, label in ((vs, "velocity"), (as_, "acceleration")):
+        present = [h for h in group if h in header]
+        if present and len(present) != n:
+            absent = [h for h in group if h not in header]
+            raise ConfigError(
+                f"{p}:{header_no}: {label} columns must be all present or all absent; missing {absent[0]!r}"
+            )
+    col = {h: i for i, h in enumerate(header)}
+    rows = np.empty((len(lines) - 1, len(header)))
+    for r, (line_no, line) in enumerate(lines[1:]):
+        cells = next(csv.reader([line]))
+        if len(cells) != len(header):
+            raise ConfigError(f"{p}:{line_no}: expected {len(header)} values, got {len(cells)}")
+        for c, cell in enumerate(cells):
+            try:
+                v = float(cell)
+            except ValueError:
+                raise ConfigError(
+                    f"{p}:{line_no}: column {header[c]!r}: not a number: {cell.strip()!r}"
+                ) from None
+            if not math.isfinite(v):
+                raise ConfigError(
+                    f"{p}:{line_no}: column {header[c]!r}: not a finite number: {cell.strip()!r}"
+                )
+            rows[r, c] = v
+    if rows.shape[0] < 2:
+        raise ConfigError(f"{p}: at least two samples are needed, got {rows.shape[0]}")
+    data_lines = [ln for ln, _ in lines[1:]]
+    if "t" in col:
+        t = rows[:, col["t"]]
+        if abs(t[0]) > 1e-12:
+            raise ConfigError(f"{p}:{data_lines[0]}: t must start at 0, got {t[0]:g}")
+        dt = np.diff(t)
+        if np.any(dt <= 0):
+            k = int(np.argmax(dt <= 0)) + 1
+            raise ConfigError(f"{p}:{data_lines[k]}: t must increase, got {t[k]:g} after {t[k - 1]:g}")
+    else:
+        if sample_time_s is None:
+            raise ConfigError(
+                f"{p}: no 't' column; set trajectory.sample_time_s to the file's sample spacing"
+            )
+        t = np.arange(rows.shape[0]) * sample_time_s
+    scale = math.pi / 180.0 if units == "deg" else 1.0
+    x = rows[:, [col[h] for h in xs]]
+    if vs[0] in col:
+        v = rows[:, [col[h] for h in vs]]
+    else:
+        v = np.gradient(x, t, axis=0, edge_order=2) if t.size > 2 else np.gradient(x, t, axis=0)
+    if as_[0] in col:
+        a = rows[:, [col[h] for h in as_]]
+    else:
+        a = np.gradient(v, t, axis=0, edge_order=2) if t.size > 2 else np.gradient(v, t, axis=0)
+    if limits is not None:
+        _check_samples(p, data_lines, x, v, a, limits, n, units)
+    return SampledTrajectory(t, x * scale, v * scale, a * scale)
+
+
+def _check_samples(p: Path, line_nos: list[int], x, v, a, limits: LimitsConfig, n: int, u: str) -> None:
+    lo = _per_joint(limits.position_min, n, f"{p}: trajectory.limits.position_min")
+    hi = _per_joint(limits.position_max, n, f"{p}: trajectory.limits.position_max")
+    vmax = _per_joint(limits.velocity_max, n, f"{p}: trajectory.limits.velocity_max")
+    checks = [
+        ("position", x, (x < lo) | (x > hi), lambda j: f"the limits [{lo[j]:g}, {hi[j]:g}] {u}", u),
+        ("velocity", v, np.abs(v) > vmax, lambda j: f"velocity_max {vmax[j]:g} {u}/s", f"{u}/s"),
+    ]
+    if limits.acceleration_max is not None:
+        amax = _per_joint(limits.acceleration_max, n, f"{p}: trajectory.limits.acceleration_max")
+        checks.append(
+            (
+                "acceleration",
+                a,
+                np.abs(a) > amax,
+                lambda j: f"acceleration_max {amax[j]:g} {u}/s^2",
+                f"{u}/s^2",
+            )
+        )
+    for what, val, bad, lim_txt, unit in checks:
+        if bad.any():
+            k, j = np.argwhere(bad)[0]
+            raise ConfigError(
+                f"{p}:{line_nos[k]}: joint {j + 1} {what} {val[k, j]:.6g} {unit} is outside {lim_txt(j)}"
+            )
+
+
+# --- from a config -------------------------------------------------------------------
+
+
+def from_config(cfg: Any, n_joints: int) -> Trajectory:
+    """A waypoint or CSV trajectory from its validated config section."""
+    from ffotsmc_cli.config.pybullet import CsvTrajectoryConfig, WaypointTrajectoryConfig
+
+    if isinstance(cfg, WaypointTrajectoryConfig):
+        return load_waypoints(cfg.file, n_joints, cfg.time_scale)
+    if isinstance(cfg, CsvTrajectoryConfig):
+        return load_csv(cfg.file, n_joints, cfg.units, cfg.sample_time_s, cfg.limits)
+    raise ConfigError(f"trajectory.type: {getattr(cfg, 'type', cfg)!r} is not a file trajectory")

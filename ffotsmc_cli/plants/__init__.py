@@ -1,0 +1,1 @@
+"""Plants: one base class, one registry by ``plant.type``, one module per plant."""

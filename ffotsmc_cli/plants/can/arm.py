@@ -1,0 +1,659 @@
+"""A CAN-bus arm as a backend: python-can for the bus, cantools and a DBC for the frames.
+
+Three layers, as in the config (``config_can.py``):
+
+* :func:`open_bus` opens the bus from python-can's own words (interface, channel,
+  bitrate, options), so every python-can interface works, ``virtual`` included;
+* :class:`ArmCodec` knows frame IDs, bytes and the DBC's scaling: it turns frames
+  into drive units (encoder counts, counts/s, status codes) and back. All packing
+  is cantools' (``Message.encode`` / ``decode``); nothing here touches bytes;
+* :class:`CanArm` knows joints and SI units (rad, rad/s, N m) and is a
+  :class:`~ffotsmc_cli.backends.Backend`: ``measure()`` drains the receive queue
+  and returns the newest feedback of every joint, ``apply(tau)`` sends one
+  command frame per joint. It does not schedule anything: the wall-clock loop
+  (``rt_loop.py``) calls it once per period.
+
+The emulated robot (``emulator.py``) uses the same codec and unit mapping from the
+drives' side, so both ends agree by construction.
+
+Freshness: a feedback frame counts as fresh when its sample counter advances (mod
+2^bits; a frame that repeats or goes back is stale and ignored, as is a late frame
+overtaken by a newer one). Without a counter signal every frame is fresh. Each
+joint's ``rx_time`` is the time of its newest fresh frame (the interface's receive
+timestamp, epoch s); the loop's watchdog and the logged feedback age are measured
+from it on the wall clock, so a host stall counts in full. A joint whose frame is
+missing from a poll is extrapolated by the whole periods elapsed since that frame.
+With synchronous drives (``[plant.emulate] clock = "sync"``) the loop waits for
+every joint's frame instead (:meth:`CanArm.measure_set`) and nothing is
+extrapolated: such drives do not move on without a command set.
+
+Checks at construction (one-line :class:`ConfigError`): the torque limit and the
+velocity limit must fit their DBC signals at the configured scale (a velocity
+signal that saturates below the limit could never trip it; a reading at the
+signal's rail is treated as over the limit), and the signal mapping must be
+complete (every signal of a command frame mapped, one frame per joint).
+
+Bus errors: any exception from python-can's send/recv, a bus state of ERROR, and a
+bus-off error frame raise :class:`BusFault`. Error frames are read as SocketCAN
+defines them (class bits in the arbitration ID; 0x40 = bus-off); others are counted.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import can
+import numpy as np
+from numpy.typing import NDArray
+
+from ffotsmc_cli.config.can import CanPlantConfig, SignalNames
+from ffotsmc_cli.config.types import ConfigError
+from ffotsmc_cli.plants.base import BackendError
+
+#: SocketCAN error class bit for bus-off (linux/can/error.h, CAN_ERR_BUSOFF).
+CAN_ERR_BUSOFF = 0x40
+TWO_PI = 2.0 * math.pi
+#: safety.velocity_limit must stay below this fraction of what the velocity signal
+#: carries, so that a reading over the limit is still a number and not the rail.
+VELOCITY_HEADROOM = 0.9
+
+
+class SafetyFault(RuntimeError):
+    """A condition of the arm or the bus that must stop the run (one-line reason)."""
+
+
+class BusFault(SafetyFault, BackendError):
+    """The bus failed: a send/receive error, bus state ERROR, or a bus-off frame."""
+
+
+def open_bus(
+    cfg: CanPlantConfig, interface: str | None = None, channel: str | int | None = None
+) -> can.BusABC:
+    """``can.Bus`` from the config (interface/channel may be overridden).
+
+    Raises :class:`ConfigError` (one line) when the bus cannot be opened: the
+    interface is unknown, its driver is missing, or the channel does not exist.
+    """
+    kwargs: dict[str, Any] = dict(cfg.bus_options)
+    if cfg.bitrate is not None:
+        kwargs["bitrate"] = cfg.bitrate
+    interface = interface or cfg.interface
+    channel = cfg.channel if channel is None else channel
+    try:
+        return can.Bus(interface=interface, channel=channel, **kwargs)
+    except (can.CanError, OSError, ValueError, TypeError, ImportError, NotImplementedError) as exc:
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ConfigError(
+            f"plant.interface: cannot open python-can interface {interface!r}, channel {channel!r}: {msg}"
+        ) from None
+
+
+# --- the frames ------------------------------------------------------------------------
+
+
+def _signal_range(sig: Any) -> tuple[float, float]:
+    """Physical range a signal can carry: its raw bit range, narrowed by the DBC's min/max."""
+    if sig.is_float:
+        lo, hi = -math.inf, math.inf
+    else:
+        if sig.is_signed:
+            raw_lo, raw_hi = -(2 ** (sig.length - 1)), 2 ** (sig.length - 1) - 1
+        else:
+            raw_lo, raw_hi = 0, 2**sig.length - 1
+        a, b = raw_lo * sig.scale + sig.offset, raw_hi * sig.scale + sig.offset
+        lo, hi = min(a, b), max(a, b)
+    if sig.minimum is not None:
+        lo = max(lo, float(sig.minimum))
+    if sig.maximum is not None:
+        hi = min(hi, float(sig.maximum))
+    return lo, hi
+
+
+def _choice_code(sig: Any, name: str) -> int | None:
+    for code, label in (sig.choices or {}).items():
+        if str(label).strip().upper() == name:
+            return int(code)
+    return None
+
+
+@dataclass
+class JointFrames:
+    """One joint's two DBC messages and what the codec needs to know about them."""
+
+    names: SignalNames
+    feedback: Any  # cantools Message
+    command: Any
+    counter_mod: int  # 0: no counter signal
+    command_counter_mod: int
+    command_range: tuple[float, float]  # drive units
+    position_range: tuple[float, float]  # counts
+    velocity_range: tuple[float, float]  # counts/s
+    enabled_code: int | None
+    disabled_code: int | None
+    fault_code: int | None
+    #: Signals of the feedback message that [plant.signals] does not name (the
+    #: controller ignores them; the emulator cannot encode the frame without them).
+    feedback_unmapped: tuple[str, ...] = ()
+
+
+class ArmCodec:
+    """Frames <-> drive units, per joint, from the DBC (cantools does the packing)."""
+
+    def __init__(self, db: Any, names: list[SignalNames], dbc_path: str = "<dbc>") -> None:
+        self.joints: list[JointFrames] = []
+        for i, nm in enumerate(names):
+            where = f"plant.signals (joint {i + 1})"
+            fb = _message(db, nm.feedback_message, where, dbc_path)
+            cmd = _message(db, nm.command_message, where, dbc_path)
+            if fb.frame_id == cmd.frame_id:
+                raise ConfigError(
+                    f"{where}: feedback_message and command_message are the same frame "
+                    f"{fb.name} (ID 0x{fb.frame_id:X}) of {dbc_path}"
+                )
+            roles_fb = {
+                "position": nm.position,
+                "velocity": nm.velocity,
+                "status": nm.status,
+                "counter": nm.counter,
+            }
+            roles_cmd = {"command": nm.command, "enable": nm.enable, "command_counter": nm.command_counter}
+            unmapped: dict[str, list[str]] = {}
+            for msg, roles in ((fb, roles_fb), (cmd, roles_cmd)):
+                have = {s.name for s in msg.signals}
+                named: dict[str, str] = {}
+                for role, s in roles.items():
+                    if not s:
+                        continue
+                    if s not in have:
+                        raise ConfigError(
+                            f"{where}: signal {s!r} is not in message {msg.name} of {dbc_path} "
+                            f"(it has: {', '.join(sorted(have))})"
+                        )
+                    if s in named:
+                        raise ConfigError(
+                            f"{where}: {named[s]} and {role} both name signal {s!r} of {msg.name}"
+                        )
+                    named[s] = role
+                unmapped[msg.name] = [s.name for s in msg.signals if s.name not in named]
+            # cantools encodes a frame from all of its signals: an unmapped one would
+            # fail at the first send (KeyError), in the loop. Refuse it here.
+            if unmapped[cmd.name]:
+                raise ConfigError(
+                    f"{where}: message {cmd.name} of {dbc_path} has signal(s) "
+                    f"{', '.join(unmapped[cmd.name])} that [plant.signals] does not map "
+                    f"(command = {nm.command!r}, enable = {nm.enable!r}, "
+                    f"command_counter = {nm.command_counter!r}); a command frame needs all its signals"
+                )
+            status = fb.get_signal_by_name(nm.status) if nm.status else None
+            self.joints.append(
+                JointFrames(
+                    names=nm,
+                    feedback=fb,
+                    command=cmd,
+                    counter_mod=2 ** fb.get_signal_by_name(nm.counter).length if nm.counter else 0,
+                    command_counter_mod=(
+                        2 ** cmd.get_signal_by_name(nm.command_counter).length if nm.command_counter else 0
+                    ),
+                    command_range=_signal_range(cmd.get_signal_by_name(nm.command)),
+                    position_range=_signal_range(fb.get_signal_by_name(nm.position)),
+                    velocity_range=(
+                        _signal_range(fb.get_signal_by_name(nm.velocity)) if nm.velocity else (0.0, 0.0)
+                    ),
+                    enabled_code=_choice_code(status, "ENABLED") if status else None,
+                    disabled_code=_choice_code(status, "DISABLED") if status else None,
+                    fault_code=_choice_code(status, "FAULT") if status else None,
+                    feedback_unmapped=tuple(unmapped[fb.name]),
+                )
+            )
+        # One feedback and one command frame per joint, and no frame in both roles:
+        # a shared frame would map to whichever joint came last.
+        owner: dict[int, tuple[str, int]] = {}
+        for role in ("feedback", "command"):
+            for i, jf in enumerate(self.joints):
+                msg = getattr(jf, role)
+                prev = owner.get(msg.frame_id)
+                if prev is not None:
+                    prole, pi = prev
+                    if prole == role:
+                        raise ConfigError(
+                            f"plant.signals: joints {pi + 1} and {i + 1} share the {role} message "
+                            f"{msg.name} (ID 0x{msg.frame_id:X}) of {dbc_path}; each joint needs "
+                            f"a {role} frame of its own"
+                        )
+                    raise ConfigError(
+                        f"plant.signals: message {msg.name} (ID 0x{msg.frame_id:X}) of {dbc_path} is "
+                        f"joint {pi + 1}'s {prole} and joint {i + 1}'s {role}; a frame is one or the other"
+                    )
+                owner[msg.frame_id] = (role, i)
+        #: frame ID -> joint index, for feedback and for command frames.
+        self.feedback_ids = {jf.feedback.frame_id: i for i, jf in enumerate(self.joints)}
+        self.command_ids = {jf.command.frame_id: i for i, jf in enumerate(self.joints)}
+
+    @classmethod
+    def from_config(cls, cfg: CanPlantConfig) -> ArmCodec:
+        import cantools
+
+        try:
+            db = cantools.database.load_file(cfg.dbc, database_format="dbc", strict=True)
+        except Exception as exc:  # cantools raises many kinds for a bad file
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ConfigError(f"plant.dbc: cannot read {cfg.dbc}: {first}") from None
+        return cls(db, [cfg.signals.for_joint(i) for i in range(cfg.n_joints)], cfg.dbc)
+
+    def require_encodable_feedback(self) -> None:
+        """ConfigError unless every feedback frame can be encoded (the emulator's side)."""
+        for i, jf in enumerate(self.joints):
+            if jf.feedback_unmapped:
+                raise ConfigError(
+                    f"plant.signals (joint {i + 1}): message {jf.feedback.name} has signal(s) "
+                    f"{', '.join(jf.feedback_unmapped)} that [plant.signals] does not map; "
+                    "the emulated robot cannot encode its feedback frame without them"
+                )
+
+    # Drive side (used by the controller) --------------------------------------------
+
+    def decode_feedback(self, j: int, data: bytes) -> dict[str, float]:
+        return self.joints[j].feedback.decode(data, decode_choices=False)
+
+    def encode_command(self, j: int, units: float, enable: bool, counter: int) -> can.Message:
+        jf = self.joints[j]
+        nm = jf.names
+        sig = {nm.command: units}
+        if nm.enable:
+            sig[nm.enable] = 1 if enable else 0
+        if nm.command_counter:
+            sig[nm.command_counter] = counter % jf.command_counter_mod
+        # strict=False: ranges were checked by the caller (CanArm._check_command) in
+        # joint units, with a message that names the joint.
+        data = jf.command.encode(sig, strict=False)
+        return can.Message(
+            arbitration_id=jf.command.frame_id, data=data, is_extended_id=jf.command.is_extended_frame
+        )
+
+    # Robot side (used by the emulator) ----------------------------------------------
+
+    def encode_feedback(
+        self, j: int, counts: float, velocity: float, status: int, counter: int
+    ) -> can.Message:
+        jf = self.joints[j]
+        nm = jf.names
+        lo, hi = jf.position_range
+        sig: dict[str, float] = {nm.position: min(max(counts, lo), hi)}
+        if nm.velocity:
+            vlo, vhi = jf.velocity_range
+            sig[nm.velocity] = min(max(velocity, vlo), vhi)  # a drive saturates, it does not wrap
+        if nm.status:
+            sig[nm.status] = status
+        if nm.counter:
+            sig[nm.counter] = counter % jf.counter_mod
+        data = jf.feedback.encode(sig, strict=False)
+        return can.Message(
+            arbitration_id=jf.feedback.frame_id, data=data, is_extended_id=jf.feedback.is_extended_frame
+        )
+
+    def decode_command(self, j: int, data: bytes) -> tuple[float, bool, int | None]:
+        """(command in drive units, enable, counter) of a command frame of joint j."""
+        jf = self.joints[j]
+        nm = jf.names
+        sig = jf.command.decode(data, decode_choices=False)
+        enable = bool(sig[nm.enable]) if nm.enable else True
+        counter = int(sig[nm.command_counter]) if nm.command_counter else None
+        return float(sig[nm.command]), enable, counter
+
+
+def _message(db: Any, name: str, where: str, dbc_path: str) -> Any:
+    try:
+        return db.get_message_by_name(name)
+    except KeyError:
+        raise ConfigError(f"{where}: message {name!r} is not in {dbc_path}") from None
+
+
+# --- units -------------------------------------------------------------------------------
+
+
+class JointMap:
+    """Drive units <-> SI per joint: x = sign (counts - offset) 2 pi / counts_per_rev,
+    command = sign tau command_scale."""
+
+    def __init__(self, cfg: CanPlantConfig) -> None:
+        self.sign = [float(j.sign) for j in cfg.joints]
+        self.offset = [float(j.offset_counts) for j in cfg.joints]
+        self.rad_per_count = [TWO_PI / j.counts_per_rev for j in cfg.joints]
+        self.scale = [float(j.command_scale) for j in cfg.joints]
+
+    def position(self, j: int, counts: float) -> float:
+        return self.sign[j] * (counts - self.offset[j]) * self.rad_per_count[j]
+
+    def velocity(self, j: int, counts_per_s: float) -> float:
+        return self.sign[j] * counts_per_s * self.rad_per_count[j]
+
+    def counts(self, j: int, x: float) -> float:
+        return x / (self.sign[j] * self.rad_per_count[j]) + self.offset[j]
+
+    def counts_per_s(self, j: int, xdot: float) -> float:
+        return xdot / (self.sign[j] * self.rad_per_count[j])
+
+    def command_units(self, j: int, tau: float) -> float:
+        return self.sign[j] * tau * self.scale[j]
+
+    def torque(self, j: int, units: float) -> float:
+        return units / (self.sign[j] * self.scale[j])
+
+
+# --- the backend -------------------------------------------------------------------------
+
+
+class CanArm:
+    """A CAN arm as a :class:`~ffotsmc_cli.backends.Backend` (see the module docstring)."""
+
+    def __init__(self, cfg: CanPlantConfig, h: float, bus: can.BusABC | None = None) -> None:
+        self.cfg = cfg
+        self.h = float(h)
+        self.n_joints = cfg.n_joints
+        self.joint_names = cfg.joint_names
+        self.revolute = [True] * self.n_joints
+        self.codec = ArmCodec.from_config(cfg)
+        self.map = JointMap(cfg)
+        n = self.n_joints
+        self._command_limits = [jf.command_range for jf in self.codec.joints]
+        tl = cfg.per_joint(cfg.safety.torque_limit)
+        for j in range(n):
+            lo, hi = self._command_limits[j]
+            units = self.map.scale[j] * tl[j]
+            if not (lo <= -units and units <= hi):
+                sig = self.codec.joints[j].names.command
+                raise ConfigError(
+                    f"plant.safety.torque_limit[{j}]: {tl[j]:g} N m is {units:g} drive units "
+                    f"(command_scale {self.map.scale[j]:g}), beyond what {sig} carries "
+                    f"[{lo:g}, {hi:g}]"
+                )
+        self._check_velocity_signal(cfg)
+        self.bus = bus if bus is not None else open_bus(cfg)
+        self._closed = False
+        self.x = np.zeros(n)
+        self.xdot = np.zeros(n)
+        #: Time (s, epoch) of each joint's newest fresh frame; -inf before the first.
+        self.rx_time = [-math.inf] * n
+        #: Newest status code per joint (-1: none yet or no status signal).
+        self.status = [-1] * n
+        #: Polls since each joint's last fresh frame (for sync(); the watchdog uses time).
+        self.polls_since_fresh = [0] * n
+        #: Per joint: the newest velocity reading sits at its signal's rail (the
+        #: true speed is unknown, at least the rail); ``at_rail``: any joint does.
+        self.velocity_rail = [False] * n
+        self.at_rail = False
+        #: Set once any frame with enable = 1 has gone out: until then the drives
+        #: were never powered by this run, and the stop only sends enable = 0.
+        self.commanded = False
+        self._last_units: list[float] = [0.0] * n
+        self.seen = [False] * n
+        self._counter: list[int | None] = [None] * n
+        self._prev_x = [0.0] * n
+        #: The drives are synchronous (``plant.emulate.clock = "sync"``): each command
+        #: set is answered by one feedback set; the loop waits for it (measure_set)
+        #: and a missing frame is not extrapolated (the arm has not moved on).
+        self.sync_feedback = cfg.emulate is not None and cfg.emulate.clock == "sync"
+        self._extrapolate = cfg.watchdog.extrapolate_missing and not self.sync_feedback
+        #: Per joint: a fresh frame arrived since the last measure_set().
+        self._fresh_since = [False] * n
+        self._prev_t = [0.0] * n
+        self._cmd_counter = 0
+        self.frames_rx = 0
+        self.stale_frames = 0
+        self.bad_frames = 0
+        self.error_frames = 0
+        self.frames_tx = 0
+        self._fault_code = [jf.fault_code for jf in self.codec.joints]
+        self._poll_no = 0
+
+    # Feedback --------------------------------------------------------------------------
+
+    def poll(self, timeout: float = 0.0) -> int:
+        """Take every frame waiting in the receive queue; the first wait up to ``timeout``.
+
+        Returns the number of fresh feedback frames. Raises :class:`BusFault`.
+        """
+        recv = self.bus.recv
+        ids = self.codec.feedback_ids
+        psf = self.polls_since_fresh
+        for j in range(self.n_joints):
+            psf[j] += 1
+        fresh = 0
+        now = time.time()
+        wait = timeout
+        while True:
+            try:
+                msg = recv(wait)
+            except can.CanError as exc:
+                raise BusFault(f"bus error: receive failed: {exc}") from None
+            if msg is None:
+                break
+            wait = 0.0
+            if msg.is_error_frame:
+                self._error_frame(msg)
+                continue
+            j = ids.get(msg.arbitration_id)
+            if j is None:
+                continue  # other traffic on the bus (our own commands, other nodes)
+            fresh += self._feedback(j, msg, now)
+        if self._extrapolate and fresh < self.n_joints:
+            # A missing frame: the joint has moved on meanwhile (see WatchdogConfig),
+            # by as many periods as have passed since its last fresh frame (on the
+            # clock, so a host stall counts in full). Whole periods: the result is
+            # where the missing frame would have put it, consistent with the others.
+            h, x, xd, px, rx = self.h, self.x, self.xdot, self._prev_x, self.rx_time
+            for j in range(self.n_joints):
+                if psf[j] and self.seen[j]:
+                    x[j] = px[j] + xd[j] * (int((now - rx[j]) / h) * h)
+        # Bus state is cheap on some interfaces and a driver call on others: ask 10x/s.
+        self._poll_no += 1
+        if self._poll_no % 50 == 0:
+            self._check_state()
+        return fresh
+
+    def _feedback(self, j: int, msg: can.Message, now: float) -> int:
+        jf = self.codec.joints[j]
+        nm = jf.names
+        self.frames_rx += 1
+        try:
+            sig = jf.feedback.decode(msg.data, decode_choices=False)
+        except Exception:  # noqa: BLE001 - a malformed frame is counted; the watchdog decides
+            self.bad_frames += 1
+            return 0
+        steps = 1
+        if jf.counter_mod:
+            c = int(sig[nm.counter])
+            last = self._counter[j]
+            if last is not None:
+                steps = (c - last) % jf.counter_mod
+                if steps == 0 or steps > jf.counter_mod // 2:
+                    self.stale_frames += 1  # repeated, or overtaken by a newer frame
+                    return 0
+            self._counter[j] = c
+        # Bus timestamps are epoch seconds on socketcan and virtual; some interfaces
+        # count from device start, where only the host's arrival time is meaningful.
+        ts = msg.timestamp if abs(msg.timestamp - now) < 5.0 else now
+        x = self.map.position(j, float(sig[nm.position]))
+        if nm.velocity:
+            raw = float(sig[nm.velocity])
+            self.xdot[j] = self.map.velocity(j, raw)
+            vlo, vhi = jf.velocity_range
+            rail = raw <= vlo or raw >= vhi
+            if rail is not self.velocity_rail[j]:
+                self.velocity_rail[j] = rail
+                self.at_rail = any(self.velocity_rail)
+        elif self.seen[j]:
+            dt = steps * self.h if jf.counter_mod else ts - self._prev_t[j]
+            self.xdot[j] = (x - self._prev_x[j]) / dt if dt > 0 else 0.0
+        self._prev_x[j], self._prev_t[j] = x, ts
+        self.x[j] = x
+        if nm.status:
+            self.status[j] = int(sig[nm.status])
+        self.rx_time[j] = ts
+        self.polls_since_fresh[j] = 0
+        self._fresh_since[j] = True
+        self.seen[j] = True
+        return 1
+
+    def _error_frame(self, msg: can.Message) -> None:
+        self.error_frames += 1
+        if msg.arbitration_id & CAN_ERR_BUSOFF:
+            raise BusFault(f"bus error: bus-off (error frame 0x{msg.arbitration_id:X})")
+        if self.error_frames > self.cfg.watchdog.max_error_frames:
+            raise BusFault(
+                f"bus error: {self.error_frames} error frame(s), more than "
+                f"watchdog.max_error_frames = {self.cfg.watchdog.max_error_frames} "
+                f"(last: 0x{msg.arbitration_id:X})"
+            )
+
+    def _check_state(self) -> None:
+        try:
+            state = self.bus.state
+        except (NotImplementedError, can.CanError):
+            return
+        if state == can.BusState.ERROR:
+            raise BusFault("bus error: the CAN controller reports bus state ERROR")
+
+    def _check_velocity_signal(self, cfg: CanPlantConfig) -> None:
+        """The velocity limit must lie comfortably inside what the velocity signal carries."""
+        vl = cfg.per_joint(cfg.safety.velocity_limit)
+        for j, jf in enumerate(self.codec.joints):
+            if not jf.names.velocity:
+                continue  # differenced positions: no signal to saturate
+            lo, hi = jf.velocity_range
+            carried = min(-lo, hi)  # counts/s, both directions
+            need = vl[j] / self.map.rad_per_count[j]
+            if not need <= VELOCITY_HEADROOM * carried:
+                most = VELOCITY_HEADROOM * max(carried, 0.0) * self.map.rad_per_count[j]
+                raise ConfigError(
+                    f"plant.safety.velocity_limit[{j}]: {vl[j]:g} rad/s is {need:.6g} counts/s at "
+                    f"counts_per_rev {cfg.joints[j].counts_per_rev:.10g}, but {jf.names.velocity} carries "
+                    f"[{lo:g}, {hi:g}] counts/s and the limit must stay below "
+                    f"{VELOCITY_HEADROOM:.0%} of that ({most:.4g} rad/s), or a reading saturates "
+                    "before it trips"
+                )
+
+    def stalest(self, now: float) -> tuple[int, float]:
+        """(joint, age in s) of the joint whose newest fresh frame is oldest at ``now`` (epoch s)."""
+        rx = self.rx_time
+        oldest = min(rx)
+        return rx.index(oldest), now - oldest
+
+    def wait_for_all(self, timeout_s: float) -> list[str]:
+        """Wait until every joint has sent one frame; return the names still silent."""
+        end = time.monotonic() + timeout_s
+        while not all(self.seen):
+            left = end - time.monotonic()
+            if left <= 0:
+                break
+            self.poll(min(left, 0.01))
+        return [self.joint_names[j] for j in range(self.n_joints) if not self.seen[j]]
+
+    def sync(self, timeout_s: float) -> float | None:
+        """Drop what is queued, then wait for the next frame of every joint; return the
+        monotonic time (``time.perf_counter``) that set was complete, None on timeout.
+
+        The loop puts its releases at a fixed phase after this instant, i.e. after
+        the drives' own transmit cadence rather than after whenever it started.
+        """
+        self.poll()
+        end = time.monotonic() + timeout_s
+        got = [False] * self.n_joints
+        while not all(got):
+            left = end - time.monotonic()
+            if left <= 0:
+                return None
+            self.poll(min(left, 0.01))
+            for j in range(self.n_joints):
+                got[j] = got[j] or self.polls_since_fresh[j] == 0
+        return time.perf_counter()
+
+    def fault_joint(self) -> int | None:
+        """Index of a joint whose drive reports FAULT, else None."""
+        for j, code in enumerate(self.status):
+            fc = self._fault_code[j]
+            if fc is not None and code == fc:
+                return j
+        return None
+
+    def enabled(self, j: int) -> bool | None:
+        """Whether joint j's drive reports ENABLED (None: the DBC cannot tell)."""
+        code = self.codec.joints[j].enabled_code
+        return None if code is None else self.status[j] == code
+
+    # Backend protocol ----------------------------------------------------------------------
+
+    def measure(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Newest position (rad) and velocity (rad/s) of every joint (arrays owned here)."""
+        self.poll()
+        return self.x, self.xdot
+
+    def measure_set(self, timeout_s: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Synchronous drives: wait up to ``timeout_s`` until every joint has sent a fresh
+        frame since the previous call (the answer to the last command set), then the
+        newest feedback. On timeout the stale joints keep their last frame; the
+        loop's watchdog judges them by their age."""
+        got = self._fresh_since
+        self.poll()
+        if not all(got):
+            end = time.perf_counter() + timeout_s
+            while not all(got):
+                left = end - time.perf_counter()
+                if left <= 0:
+                    break
+                self.poll(min(left, 0.002))
+        for j in range(self.n_joints):
+            got[j] = False
+        return self.x, self.xdot
+
+    def apply(self, tau: NDArray[np.float64]) -> None:
+        """Send one command frame per joint (enabled). Raises SafetyFault/BusFault."""
+        self.send(tau, enable=True)
+
+    def check_command(self, tau: NDArray[np.float64] | list[float]) -> list[float]:
+        """tau (N m) -> drive units; SafetyFault if one does not fit its DBC signal."""
+        units = [self.map.command_units(j, float(tau[j])) for j in range(self.n_joints)]
+        for j, u in enumerate(units):
+            lo, hi = self._command_limits[j]
+            if not (lo <= u <= hi):
+                raise SafetyFault(
+                    f"{self.joint_names[j]} command {float(tau[j]):.6g} N m = {u:.6g} drive units "
+                    f"is outside what the DBC carries [{lo:g}, {hi:g}]"
+                )
+        return units
+
+    def send(self, tau: NDArray[np.float64] | list[float], enable: bool = True) -> None:
+        """Check every joint's command first, then send them all (never a partial set
+        that fails a check; a bus error may still cut a set short)."""
+        units = self.check_command(tau)
+        self._cmd_counter += 1
+        enc = self.codec.encode_command
+        send = self.bus.send
+        if enable:
+            self._last_units = units
+        for j in range(self.n_joints):
+            msg = enc(j, units[j], enable, self._cmd_counter)
+            try:
+                send(msg, 0.0)  # never block the loop on a full transmit queue
+            except can.CanError as exc:
+                if enable and j:
+                    self.commanded = True  # some drives got this set
+                raise BusFault(f"bus error: send failed ({self.joint_names[j]}): {exc}") from None
+            self.frames_tx += 1
+        if enable:
+            self.commanded = True
+
+    def last_torque(self) -> list[float]:
+        """The torques (N m) of the newest set sent with enable = 1 (zeros before any)."""
+        return [self.map.torque(j, u) for j, u in enumerate(self._last_units)]
+
+    def end_effector(self) -> None:
+        return None
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self.bus.shutdown()

@@ -1,0 +1,563 @@
+"""A torque-controlled URDF arm in PyBullet with a per-joint actuator model.
+
+Physics
+-------
+PyBullet in DIRECT mode (GUI on request), gravity on, fixed base, link inertias
+from the URDF file (``URDF_USE_INERTIA_FROM_FILE``), time step h / substeps, one
+``stepSimulation`` per sub-step. The default velocity motors of the actuated
+joints are disabled (``VELOCITY_CONTROL`` with zero force) and the torque is
+commanded with ``TORQUE_CONTROL`` every step (PyBullet clears applied torques
+after each step). The URDF's joint damping and PyBullet's default link damping
+are switched off: the actuator model below is the only friction.
+
+PyBullet's step is semi-implicit Euler with qdd = M(q)^-1 (tau' - b(q, qd)),
+where b = C qd + G is what ``calculateInverseDynamics(q, qd, 0)`` returns
+(``tests/test_pybullet.py`` checks that identity).
+
+Actuator model, per joint j (see docs/sim-iiwa.md for the defaults)
+--------------------------------------------------------------------
+* torque limit: the commanded torque is clipped to +-torque_limit_j;
+* reflected rotor inertia Ja_j (N^2 J_rotor), viscous friction cv_j and
+  Coulomb friction Fc_j. PyBullet has no armature, and adding Ja to a link's
+  inertia would be wrong (it would also load every joint upstream and couple
+  through the link's rotation, N times more than a real rotor does). The exact
+  diagonal-armature model (the one MuJoCo's ``armature`` implements) is
+
+      (M + diag(Ja)) qdd = tau - b - cv qd - f_c,
+
+  so each step the backend computes that acceleration and hands PyBullet the
+  torque that produces it, tau' = b + M qdd: PyBullet's own step then yields
+  qdd exactly. The viscous term is taken at the end-of-step velocity
+  (qd + h qdd), i.e. implicitly, by adding h cv to the diagonal: with the
+  small link inertias of a wrist (1e-3 kg m^2) an explicit cv = 0.56 N m s/rad
+  would already sit at h cv / M = 1.1, next to the explicit stability limit.
+  Coulomb friction is the torque that would stop the joint within this step,
+  bounded by Fc (stiction and sliding in one rule, as a constraint solver
+  would treat it): f_j = clip(qd_free_j / (h [A^-1]_jj), -Fc_j, Fc_j) with
+  qd_free the end-of-step velocity without it and A = M + diag(Ja + h cv).
+  That is one Jacobi sweep of the friction problem: exact for one sticking
+  joint and for sliding ones, with a small creep when coupled joints stick
+  together.
+  Cost per physics step: one inverse dynamics call (b) and one (14 x 21)
+  matrix product with [b, tau, qd]; the matrices are rebuilt from M(q) (one
+  mass matrix, one 7 x 7 inverse) every ``mass_matrix_period`` control
+  periods, since M changes little in 20 ms (the docs give the measured effect).
+  With Ja = cv = Fc = 0 none of this runs and tau goes to PyBullet directly.
+* encoder: positions are quantised to counts_per_rev per joint revolution;
+  the velocity is the backward difference of the quantised positions, as a
+  drive without a tachometer computes it;
+* measurement delay: ``measure()`` at tick k returns the reading of tick
+  k - delay_j. ``end_effector()`` returns the true (unquantised) end-effector
+  position of the same instant (the largest delay, if they differ), so the
+  Cartesian rows of a table describe the same samples as the joint rows.
+
+Forward kinematics of a whole trajectory runs on a second DIRECT client with
+the same URDF, so it never disturbs the simulation.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ffotsmc_cli.config.types import ConfigError
+
+
+def _import_pybullet():  # noqa: ANN202
+    """Import pybullet without the "pybullet build time" line it writes to the
+    C-level stderr on import (noise before every run's output)."""
+    import sys
+
+    if "pybullet" in sys.modules:
+        return sys.modules["pybullet"]
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+            import pybullet
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+    return pybullet
+
+
+p = _import_pybullet()
+
+#: Stand-in resolution for "no quantisation" (counts_per_rev = 0): 2^50 counts per
+#: revolution, 5.6e-15 rad, below what a float64 angle of order 1 resolves anyway.
+_IDEAL_COUNTS = float(2**50)
+
+
+def _load(client: int, urdf: str) -> int:
+    try:
+        return p.loadURDF(urdf, useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client)
+    except p.error as exc:
+        raise ConfigError(f"plant.urdf: PyBullet cannot load {urdf}: {exc}") from None
+
+
+class PyBulletArm:
+    """A URDF arm as a :class:`ffotsmc_cli.backends.Backend` (see module docstring)."""
+
+    def __init__(
+        self,
+        urdf: str,
+        h: float,
+        *,
+        joint_names: list[str] | None = None,
+        end_effector_link: str | None = None,
+        end_effector_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        initial_position: NDArray[np.float64] | list[float] | None = None,
+        gravity_m_s2: float = 9.81,
+        substeps: int = 1,
+        gui: bool = False,
+        rotor_inertia: NDArray[np.float64] | list[float] | float = 0.0,
+        viscous: NDArray[np.float64] | list[float] | float = 0.0,
+        coulomb: NDArray[np.float64] | list[float] | float = 0.0,
+        torque_limit: NDArray[np.float64] | list[float] | float = math.inf,
+        counts_per_rev: NDArray[np.int64] | list[int] | int = 0,
+        delay_samples: NDArray[np.int64] | list[int] | int = 0,
+        mass_matrix_period: int = 1,
+        expected_joints: int | None = None,
+    ) -> None:
+        if not h > 0:
+            raise ValueError(f"sample time h must be > 0, got {h}")
+        self.h = float(h)
+        self.urdf = str(Path(urdf).resolve())
+        self.substeps = int(substeps)
+        #: The second difference of the position over a period sees this share of
+        #: the torque held in the latest period (the rest: the one before). For
+        #: semi-implicit Euler with n sub-steps it is (n + 1) / (2 n); 1/2 for exact
+        #: integration. Identification pairs torque and motion with it.
+        self.torque_weight = (self.substeps + 1) / (2.0 * self.substeps)
+        self.gui = bool(gui)
+        self._closed = True
+        self._fk_client: int | None = None
+        if gui and not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
+            raise ConfigError("plant.gui: no display (DISPLAY is not set); run without --gui")
+        self._c = p.connect(p.GUI if gui else p.DIRECT)
+        if self._c < 0:
+            raise ConfigError("plant.gui: cannot open the PyBullet GUI" if gui else "cannot start PyBullet")
+        self._closed = False
+        try:
+            self._setup(joint_names, end_effector_link, expected_joints)
+            n = self.n_joints
+            self.ee_offset = tuple(float(v) for v in end_effector_offset_m)
+            self._has_offset = any(v != 0.0 for v in self.ee_offset)
+            c = self._c
+            p.setGravity(0.0, 0.0, -float(gravity_m_s2), physicsClientId=c)
+            p.setTimeStep(self.h / self.substeps, physicsClientId=c)
+            self._init_actuator(
+                n,
+                rotor_inertia,
+                viscous,
+                coulomb,
+                torque_limit,
+                counts_per_rev,
+                delay_samples,
+                mass_matrix_period,
+            )
+            q0 = (
+                np.zeros(n)
+                if initial_position is None
+                else np.broadcast_to(np.asarray(initial_position, dtype=np.float64), (n,)).copy()
+            )
+            out = (q0 < self.position_min) | (q0 > self.position_max)
+            if out.any():
+                j = int(np.argmax(out))
+                raise ConfigError(
+                    f"plant.initial_position: joint {j + 1} ({self.joint_names[j]}) at {q0[j]:.6g} rad is "
+                    f"outside the URDF limits [{self.position_min[j]:.6g}, {self.position_max[j]:.6g}]"
+                )
+            self.reset(q0)
+        except BaseException:
+            self.close()
+            raise
+
+    # --- construction -------------------------------------------------------------
+
+    def _setup(self, joint_names: list[str] | None, ee_link: str | None, expected: int | None) -> None:
+        c = self._c
+        body = _load(c, self.urdf)
+        self._body = body
+        infos = [
+            p.getJointInfo(body, j, physicsClientId=c) for j in range(p.getNumJoints(body, physicsClientId=c))
+        ]
+        by_name = {info[1].decode(): info for info in infos}
+        movable = [info for info in infos if info[2] != p.JOINT_FIXED]
+        if joint_names is None:
+            chosen = [info for info in movable if info[2] == p.JOINT_REVOLUTE]
+            if expected is not None and len(chosen) != expected:
+                raise ConfigError(
+                    f"plant.joint_names: the URDF has {len(chosen)} revolute joints "
+                    f"({', '.join(i[1].decode() for i in chosen)}); name the {expected} to control"
+                )
+        else:
+            missing = [nm for nm in joint_names if nm not in by_name]
+            if missing:
+                raise ConfigError(
+                    f"plant.joint_names: no joint {missing[0]!r} in {self.urdf}; it has {', '.join(by_name)}"
+                )
+            chosen = [by_name[nm] for nm in joint_names]
+        for info in chosen:
+            if info[2] != p.JOINT_REVOLUTE:
+                raise ConfigError(f"plant.joint_names: joint {info[1].decode()!r} is not revolute")
+        idx = [info[0] for info in chosen]
+        if idx != sorted(idx):
+            raise ConfigError("plant.joint_names: list the joints in the URDF's order")
+        extra = [info[1].decode() for info in movable if info[0] not in idx]
+        if extra:
+            # The mass matrix and inverse dynamics cover every movable joint; an
+            # unactuated one would make the armature correction wrong.
+            raise ConfigError(
+                f"plant.joint_names: the URDF has movable joints that are not actuated: {', '.join(extra)}"
+            )
+        self._idx = idx
+        self.n_joints = len(idx)
+        self.joint_names = [info[1].decode() for info in chosen]
+        self.revolute = [True] * self.n_joints
+        self.position_min = np.array([info[8] for info in chosen], dtype=np.float64)
+        self.position_max = np.array([info[9] for info in chosen], dtype=np.float64)
+        # A URDF without limits reports lower > upper (continuous joint): no limit.
+        nolim = self.position_min >= self.position_max
+        self.position_min[nolim], self.position_max[nolim] = -np.inf, np.inf
+        links = {info[12].decode(): info[0] for info in infos}
+        if ee_link is None:
+            ee_link = chosen[-1][12].decode()
+        if ee_link not in links:
+            raise ConfigError(
+                f"plant.end_effector_link: no link {ee_link!r} in {self.urdf}; it has {', '.join(links)}"
+            )
+        self.end_effector_link = ee_link
+        self._ee = links[ee_link]
+        for j in range(-1, len(infos)):
+            p.changeDynamics(body, j, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
+        for j in idx:
+            p.changeDynamics(body, j, jointDamping=0.0, physicsClientId=c)
+        # Disable the default velocity motors, which would otherwise brake the joints.
+        p.setJointMotorControlArray(body, idx, p.VELOCITY_CONTROL, forces=[0.0] * len(idx), physicsClientId=c)
+
+    def _init_actuator(
+        self,
+        n,
+        rotor_inertia,
+        viscous,
+        coulomb,
+        torque_limit,
+        counts_per_rev,
+        delay_samples,
+        mass_matrix_period,
+    ) -> None:  # noqa: ANN001
+        def vec(v, name, dtype=np.float64):  # noqa: ANN001, ANN202
+            a = np.asarray(v, dtype=dtype)
+            a = np.broadcast_to(a, (n,)).copy() if a.ndim == 0 or a.size == 1 else a.copy()
+            if a.shape != (n,):
+                raise ValueError(f"{name}: expected {n} values, got {a.size}")
+            return a
+
+        self.rotor_inertia = vec(rotor_inertia, "rotor_inertia")
+        self.viscous = vec(viscous, "viscous")
+        self.coulomb = vec(coulomb, "coulomb")
+        self.torque_limit = vec(torque_limit, "torque_limit")
+        self.counts_per_rev = vec(counts_per_rev, "counts_per_rev", np.int64)
+        self.delay_samples = vec(delay_samples, "delay_samples", np.int64)
+        if np.any(self.rotor_inertia < 0) or np.any(self.viscous < 0) or np.any(self.coulomb < 0):
+            raise ValueError("rotor_inertia, viscous and coulomb must be >= 0")
+        if (
+            np.any(self.torque_limit <= 0)
+            or np.any(self.counts_per_rev < 0)
+            or np.any(self.delay_samples < 0)
+        ):
+            raise ValueError("torque_limit must be > 0, counts_per_rev and delay_samples >= 0")
+        if mass_matrix_period < 1:
+            raise ValueError(f"mass_matrix_period must be >= 1, got {mass_matrix_period}")
+        self.mass_matrix_period = int(mass_matrix_period)
+        self._refresh_every = self.mass_matrix_period * int(self.substeps)
+        self._hi = self.torque_limit.copy()
+        self._lo = -self.torque_limit
+        self._neg_coulomb = -self.coulomb
+        self._modelled = bool(
+            np.any(self.rotor_inertia > 0) or np.any(self.viscous > 0) or np.any(self.coulomb > 0)
+        )
+        self._has_coulomb = bool(np.any(self.coulomb > 0))
+        dt = self.h / self.substeps
+        self._dt = dt
+        # A = M + diag(Ja + dt cv): armature plus the implicit part of viscous friction.
+        self._diag = np.diag(self.rotor_inertia + dt * self.viscous)
+        self._zeros = [0.0] * n
+        counts = np.where(self.counts_per_rev > 0, self.counts_per_rev.astype(np.float64), _IDEAL_COUNTS)
+        self._q_scale = counts / (2.0 * math.pi)
+        self._q_step = (2.0 * math.pi) / counts
+        self._quantise = bool(np.any(self.counts_per_rev > 0))
+        self._inv_h = 1.0 / self.h
+        d = self.delay_samples
+        self._L = int(d.max()) + 1
+        self._uniform_delay = bool(np.all(d == d[0]))
+        self._ee_delay = int(d.max())
+        # Ring buffers of the encoder reading, its velocity and the true end effector.
+        self._Q = np.zeros((self._L, n))
+        self._V = np.zeros((self._L, n))
+        self._E = np.zeros((self._L, 3))
+        self._cols = np.arange(n)
+        # rows[w] = the buffer row each joint reads when the newest row is w.
+        self._rows = (np.arange(self._L)[:, None] - d[None, :]) % self._L
+        self._qq = np.empty(n)
+        # z = [b | tau_c | qd]: one matrix product of it gives the plant torque.
+        self._z = np.zeros(3 * n)
+        self._eye = np.eye(n)
+        self._W = np.zeros((2 * n if self._has_coulomb else n, 3 * n))
+
+    # --- state ------------------------------------------------------------------
+
+    def reset(self, q0: NDArray[np.float64], qd0: NDArray[np.float64] | None = None) -> None:
+        """Put the arm at ``q0`` (rad), moving at ``qd0`` (rad/s, default at rest),
+        and fill the sensor history with that reading (zero measured velocity)."""
+        c, body = self._c, self._body
+        qd0 = np.zeros(self.n_joints) if qd0 is None else qd0
+        for j, qj, vj in zip(self._idx, q0, qd0, strict=True):
+            p.resetJointState(body, j, float(qj), float(vj), physicsClientId=c)
+        self._k = 0
+        self._read_true()
+        self._quantised_position(self._qq)
+        self._Q[:] = self._qq
+        self._V[:] = 0.0
+        self._E[:] = self._true_ee()
+        self._w = 0
+        self._factor_age = self._refresh_every  # refresh on the first step
+        self._wall0 = time.perf_counter()
+
+    def _read_true(self) -> None:
+        st = p.getJointStates(self._body, self._idx, physicsClientId=self._c)
+        self._q_list = [s[0] for s in st]
+        self._v_list = [s[1] for s in st]
+
+    def _quantised_position(self, out: NDArray[np.float64]) -> NDArray[np.float64]:
+        out[:] = self._q_list
+        if self._quantise:
+            out *= self._q_scale
+            np.rint(out, out=out)
+            out *= self._q_step
+        return out
+
+    def _true_ee(self) -> tuple[float, float, float]:
+        st = p.getLinkState(self._body, self._ee, computeForwardKinematics=1, physicsClientId=self._c)
+        if self._has_offset:
+            return p.multiplyTransforms(st[4], st[5], self.ee_offset, (0.0, 0.0, 0.0, 1.0))[0]
+        return st[4]
+
+    # --- Backend protocol -----------------------------------------------------------
+
+    def measure(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Encoder positions and velocities, delayed (arrays valid until ``apply``)."""
+        w = self._w
+        if self._uniform_delay:
+            r = self._rows[w, 0]
+            return self._Q[r], self._V[r]
+        rows = self._rows[w]
+        return self._Q[rows, self._cols], self._V[rows, self._cols]
+
+    def end_effector(self) -> NDArray[np.float64]:
+        """True end-effector position (m) at the instant of the measurement."""
+        return self._E[(self._w - self._ee_delay) % self._L]
+
+    def apply(self, tau: NDArray[np.float64]) -> None:
+        c, body, idx, z = self._c, self._body, self._idx, self._z
+        n = self.n_joints
+        tc = z[n : 2 * n]
+        np.minimum(tau, self._hi, out=tc)
+        np.maximum(tc, self._lo, out=tc)  # actuator torque limit
+        step, set_torque, states, TORQUE = (
+            p.stepSimulation,
+            p.setJointMotorControlArray,
+            p.getJointStates,
+            p.TORQUE_CONTROL,
+        )
+        for _ in range(self.substeps):
+            forces = self._plant_torque() if self._modelled else tc.tolist()
+            set_torque(body, idx, TORQUE, forces=forces, physicsClientId=c)
+            step(physicsClientId=c)
+            st = states(body, idx, physicsClientId=c)
+            self._q_list = [s[0] for s in st]
+            self._v_list = [s[1] for s in st]
+        self._k += 1
+        # New encoder sample into the ring buffer.
+        w = self._w = (self._w + 1) % self._L
+        Q, V = self._Q, self._V
+        self._quantised_position(Q[w])
+        np.subtract(Q[w], Q[w - 1], out=V[w])  # w - 1 = -1 wraps to the last row
+        V[w] *= self._inv_h
+        self._E[w] = self._true_ee()
+        if self.gui:
+            # Lock-step at wall-clock pace so a person can watch.
+            lag = self._k * self.h - (time.perf_counter() - self._wall0)
+            if lag > 0:
+                time.sleep(lag)
+
+    def _refresh(self) -> None:
+        """Rebuild the matrices of the actuator model from M(q) (module docstring).
+
+        With A = M + diag(Ja + dt cv), P = M A^-1 and z = [b, tau_c, qd]:
+        tau' = b + P (tau_c - b - cv qd - f) = [I - P, P, -P diag(cv)] z - P f,
+        and the end-of-step velocity without Coulomb friction is
+        qd_free = [-dt A^-1, dt A^-1, I - dt A^-1 diag(cv)] z.
+        """
+        n, dt, cv = self.n_joints, self._dt, self.viscous
+        M = np.array(
+            p.calculateMassMatrix(self._body, self._q_list, physicsClientId=self._c), dtype=np.float64
+        )
+        try:
+            Ainv = np.linalg.inv(M + self._diag)
+        except np.linalg.LinAlgError:
+            raise FloatingPointError(f"singular mass matrix at q = {self._q_list}") from None
+        P = self._P = M @ Ainv
+        W = self._W
+        np.subtract(self._eye, P, out=W[:n, :n])
+        W[:n, n : 2 * n] = P
+        np.multiply(P, -cv, out=W[:n, 2 * n :])
+        if self._has_coulomb:
+            dA = Ainv
+            dA *= dt
+            np.negative(dA, out=W[n:, :n])
+            W[n:, n : 2 * n] = dA
+            np.multiply(dA, -cv, out=W[n:, 2 * n :])
+            W[n:, 2 * n :] += self._eye
+            # Rows n.. give the stopping torque qd_free / (dt [A^-1]_jj) directly.
+            W[n:] /= np.diagonal(dA)[:, None]
+        self._factor_age = 0
+
+    def _plant_torque(self) -> list[float]:
+        """tau' = b + M qdd with (M + Ja + dt cv) qdd = tau_c - b - cv qd - f_c."""
+        if self._factor_age >= self._refresh_every:
+            self._refresh()
+        self._factor_age += 1
+        n, z, q, v = self.n_joints, self._z, self._q_list, self._v_list
+        z[:n] = p.calculateInverseDynamics(self._body, q, v, self._zeros, physicsClientId=self._c)
+        z[2 * n :] = v
+        y = self._W @ z
+        if not self._has_coulomb:
+            return y.tolist()
+        f = y[n:]  # the torque that would stop each joint in this step ...
+        np.minimum(f, self.coulomb, out=f)  # ... bounded by Coulomb friction
+        np.maximum(f, self._neg_coulomb, out=f)
+        return (y[:n] - self._P @ f).tolist()
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            with contextlib.suppress(p.error):
+                p.disconnect(physicsClientId=self._c)
+        if self._fk_client is not None:
+            with contextlib.suppress(p.error):
+                p.disconnect(physicsClientId=self._fk_client)
+            self._fk_client = None
+
+    # --- extras -------------------------------------------------------------------
+
+    def forward_kinematics(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
+        """End-effector positions (N, 3) in m, base frame, for joint positions (N, n).
+
+        Runs on a separate DIRECT client, so the simulation is not disturbed.
+        """
+        q = np.atleast_2d(np.asarray(q, dtype=np.float64))
+        if q.shape[1] != self.n_joints:
+            raise ValueError(
+                f"forward_kinematics: expected (N, {self.n_joints}) joint positions, got {q.shape}"
+            )
+        if self._fk_client is None:
+            self._fk_client = p.connect(p.DIRECT)
+            self._fk_body = _load(self._fk_client, self.urdf)
+        c, body, idx, ee = self._fk_client, self._fk_body, self._idx, self._ee
+        out = np.empty((q.shape[0], 3))
+        off, has_off = self.ee_offset, self._has_offset
+        for k, row in enumerate(q.tolist()):
+            p.resetJointStatesMultiDof(body, idx, [[v] for v in row], physicsClientId=c)
+            st = p.getLinkState(body, ee, computeForwardKinematics=1, physicsClientId=c)
+            out[k] = p.multiplyTransforms(st[4], st[5], off, (0.0, 0.0, 0.0, 1.0))[0] if has_off else st[4]
+        return out
+
+    def true_state(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The simulator's exact joint positions and velocities now (for tests)."""
+        return np.array(self._q_list), np.array(self._v_list)
+
+    def joint_limits(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """URDF position limits (rad), each length n (inf where the URDF has none)."""
+        return self.position_min.copy(), self.position_max.copy()
+
+    def mass_matrix(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
+        """M(q) of the rigid links plus diag(rotor_inertia): the arm's true inertia."""
+        c = self._fk_client
+        if c is None:
+            self.forward_kinematics(np.zeros((1, self.n_joints)))
+            c = self._fk_client
+        M = np.array(p.calculateMassMatrix(self._fk_body, [float(v) for v in q], physicsClientId=c))
+        return M + np.diag(self.rotor_inertia)
+
+    def log_metadata(self) -> dict[str, str]:
+        """What a replay tool needs to draw the robot, plus the actuator model."""
+        return {
+            "urdf": self.urdf,
+            "urdf_joint_names": json.dumps(self.joint_names),
+            "end_effector_link": self.end_effector_link,
+            "end_effector_offset_m": json.dumps(list(self.ee_offset)),
+            "physics": json.dumps(
+                {"engine": "pybullet", "time_step_s": self.h / self.substeps, "substeps": self.substeps}
+            ),
+            "actuator": json.dumps(
+                {
+                    "rotor_inertia": self.rotor_inertia.tolist(),
+                    "viscous": self.viscous.tolist(),
+                    "coulomb": self.coulomb.tolist(),
+                    "torque_limit": self.torque_limit.tolist(),
+                    "encoder_counts_per_rev": self.counts_per_rev.tolist(),
+                    "delay_samples": self.delay_samples.tolist(),
+                    "mass_matrix_period": self.mass_matrix_period,
+                }
+            ),
+        }
+
+
+def from_config(plant_cfg: Any, h: float) -> PyBulletArm:
+    """The backend of a validated ``[plant] type = "pybullet"`` section."""
+    from ffotsmc_cli.config import per_joint
+    from ffotsmc_cli.config.pybullet import IIWA_EE_LINK, IIWA_JOINTS
+
+    cfg = plant_cfg
+    n = cfg.n_joints
+    names = cfg.joint_names
+    ee = cfg.end_effector_link
+    if cfg.is_default_robot:
+        names = names or IIWA_JOINTS
+        ee = ee or IIWA_EE_LINK
+    a = cfg.actuator
+    try:
+        return PyBulletArm(
+            cfg.urdf,
+            h,
+            joint_names=names,
+            end_effector_link=ee,
+            end_effector_offset_m=tuple(cfg.end_effector_offset_m),
+            initial_position=per_joint(cfg.initial_position, n),
+            gravity_m_s2=cfg.gravity_m_s2,
+            substeps=cfg.substeps,
+            gui=cfg.gui,
+            rotor_inertia=per_joint(a.rotor_inertia, n),
+            viscous=per_joint(a.viscous, n),
+            coulomb=per_joint(a.coulomb, n),
+            torque_limit=per_joint(a.torque_limit, n),
+            counts_per_rev=per_joint(a.encoder_counts_per_rev, n),
+            delay_samples=per_joint(a.delay_samples, n),
+            mass_matrix_period=cfg.mass_matrix_period,
+            expected_joints=n,
+        )
+    except ValueError as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise ConfigError(f"plant: {exc}") from None
