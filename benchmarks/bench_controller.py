@@ -25,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 
 from ffotsmc_cli.config import load_experiment  # noqa: E402
 from ffotsmc_cli.control.controller import VARIANTS, Gains, Orders, SlidingModeController  # noqa: E402
-from ffotsmc_cli.run.lockstep import run_experiment  # noqa: E402
+from ffotsmc_cli.run import run_experiment  # noqa: E402
 from ffotsmc_cli.control.paper import CO, FFOTSMC_ORDERS_7DOF, GAINS_7DOF, MO  # noqa: E402
 
 PAPER_7DOF = {**GAINS_7DOF, "mo": MO, "co": CO}  # sections 2.1 and 4.2.1

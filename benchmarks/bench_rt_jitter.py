@@ -51,7 +51,7 @@ def main() -> int:
     args = ap.parse_args()
 
     from ffotsmc_cli.config import load_experiment
-    from ffotsmc_cli.run.realtime import run_hardware
+    from ffotsmc_cli.run import run_experiment as run_hardware
 
     exp, text = load_experiment(args.config)
     h = exp.run.sample_time_s

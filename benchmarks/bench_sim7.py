@@ -25,10 +25,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from ffotsmc_cli.run.setup import make_backend, make_controller  # noqa: E402
+from ffotsmc_cli.run.setup import make_controller, make_lockstep_plant as make_backend  # noqa: E402
 from ffotsmc_cli.config import Experiment, load_experiment  # noqa: E402
 from ffotsmc_cli.logs import LogWriter, read_log  # noqa: E402
-from ffotsmc_cli.run.lockstep import run_experiment  # noqa: E402
+from ffotsmc_cli.run import run_experiment  # noqa: E402
 
 CONFIG = ROOT / "configs" / "sim-iiwa" / "assembly.toml"
 

@@ -23,7 +23,7 @@ from ffotsmc_cli.run.setup import make_controller
 from ffotsmc_cli.config import ConfigError, load_experiment
 from ffotsmc_cli.plants.can.emulator import Emulator
 from ffotsmc_cli.logs import read_log
-from ffotsmc_cli.run.realtime import run_hardware
+from ffotsmc_cli.run import run_experiment as run_hardware
 from test_can_config import can_config
 from test_can_path import check_log_is_complete
 
@@ -154,6 +154,9 @@ class GoesNonFinite:
 
     def __init__(self, ctrl, after: int, how: str = "nan") -> None:  # noqa: ANN001
         self.ctrl, self.after, self.how, self.k = ctrl, after, how, 0
+
+    def applied(self, tau):  # noqa: ANN001, ANN201
+        return self.ctrl.applied(tau)
 
     def step(self, *args):  # noqa: ANN002, ANN201
         d = self.ctrl.step(*args)

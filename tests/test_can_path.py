@@ -25,7 +25,8 @@ from ffotsmc_cli.run.setup import make_controller
 from ffotsmc_cli.config import load_experiment
 from ffotsmc_cli.plants.can.emulator import MAX_CATCH_UP, Emulator
 from ffotsmc_cli.logs import read_log
-from ffotsmc_cli.run.realtime import run_hardware, timing_stats
+from ffotsmc_cli.analysis.timing import timing_stats
+from ffotsmc_cli.run import run_experiment as run_hardware
 from test_can_config import can_config
 
 TIMING_KEYS = (
@@ -215,6 +216,9 @@ class StallsOnce:
         if self.k == self.at:
             time.sleep(self.stall_s)
         return self.ctrl.step(*args)
+
+    def applied(self, tau):  # noqa: ANN001, ANN201
+        return self.ctrl.applied(tau)
 
 
 def test_a_stall_counts_each_missed_deadline_once(tmp_path: Path) -> None:

@@ -20,7 +20,7 @@ from conftest import emulated_iiwa_text, write_config
 from ffotsmc_cli.run.setup import make_controller
 from ffotsmc_cli.config import load_experiment
 from ffotsmc_cli.plants.can.emulator import Emulator
-from ffotsmc_cli.run.realtime import run_hardware
+from ffotsmc_cli.run import run_experiment as run_hardware
 from test_can_config import can_config
 from test_can_path import StallsOnce, check_log_is_complete, check_timing
 

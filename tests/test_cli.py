@@ -288,13 +288,13 @@ def test_a_crash_in_the_loop_is_logged_as_crashed_and_never_ranked(tmp_path, fig
     from ffotsmc_cli.analysis.mae import table_from_logs
     from ffotsmc_cli.plants import siso
     from ffotsmc_cli.config import load_experiment
-    from ffotsmc_cli.run.lockstep import run_experiment
+    from ffotsmc_cli.run import run_experiment
 
     class FailingPlant(siso.SisoPlant):
         def apply(self, tau):  # noqa: ANN001
             if self._k == 300:
                 raise RuntimeError("plant lost")
-            super().apply(tau)
+            return super().apply(tau)
 
     exp, text = load_experiment(write_config(tmp_path, fig3_text))
     out = tmp_path / "crash.mcap"

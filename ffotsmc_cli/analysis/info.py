@@ -3,7 +3,7 @@
 :func:`summarize` turns a :class:`~ffotsmc_cli.log.RunLog` into plain data (also
 the ``--json`` output); :func:`render_info` prints it for a terminal. Times in
 the timing block are per tick: period and jitter (period against the
-sample grid, rt_loop.period_jitter) in ms/us,
+sample grid, analysis.timing.period_jitter) in ms/us,
 controller compute time in us; MAE is eq. (37) per joint (deg or mm) and per
 Cartesian axis (mm), over the samples in the file.
 """
@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from ffotsmc_cli.analysis.mae import mae_deg_mm
+from ffotsmc_cli.analysis.timing import distribution, period_jitter
 from ffotsmc_cli.logs import RunLog
 
 #: How each end status reads to a person.
@@ -30,35 +31,20 @@ STATUS_TEXT = {
 }
 
 
-def _stats(values: np.ndarray, scale: float) -> dict[str, float] | None:
-    v = values[np.isfinite(values)] * scale
-    if not v.size:
-        return None
-    return {
-        "mean": float(v.mean()),
-        "p50": float(np.percentile(v, 50)),
-        "p99": float(np.percentile(v, 99)),
-        "max": float(v.max()),
-        "min": float(v.min()),
-    }
-
-
-def timing_stats(log: RunLog) -> dict[str, Any]:
+def log_timing(log: RunLog) -> dict[str, Any]:
     """Loop timing: period (ms), jitter (us, as the loop defines it), compute time (us), overruns."""
     d = log.data
     out: dict[str, Any] = {}
     h = log.sample_time_s
     # The first tick has no predecessor; its period is the nominal h by construction.
     period = d["period_s"][1:] if d["period_s"].size > 1 else d["period_s"]
-    out["period_ms"] = _stats(period, 1e3)
+    out["period_ms"] = distribution(period, 1e3)
     if math.isfinite(h) and period.size:
-        from ffotsmc_cli.run.realtime import period_jitter  # the loop's definition: against (k_i - k_{i-1}) h
-
-        out["jitter_us"] = _stats(period_jitter(d["period_s"], d["k"], h), 1e6)
-    out["compute_us"] = _stats(d["compute_s"], 1e6)
+        out["jitter_us"] = distribution(period_jitter(d["period_s"], d["k"], h), 1e6)
+    out["compute_us"] = distribution(d["compute_s"], 1e6)
     fb = d["feedback_age_s"]
     if fb.size and np.any(fb[np.isfinite(fb)] != 0):
-        out["feedback_age_ms"] = _stats(fb, 1e3)
+        out["feedback_age_ms"] = distribution(fb, 1e3)
     out["overruns"] = int(np.count_nonzero(d["overrun"]))
     return out
 
@@ -131,7 +117,7 @@ def summarize(log: RunLog) -> dict[str, Any]:
         },
         "file_bytes": log.file_size,
         "chunks": log.chunks,
-        "timing": timing_stats(log),
+        "timing": log_timing(log),
         "mae": mae_rows(log),
     }
 

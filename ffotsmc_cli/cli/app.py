@@ -66,7 +66,7 @@ def run(
     """Run one experiment and record every tick to an MCAP file."""
     from ffotsmc_cli.config import ConfigError
     from ffotsmc_cli.control.controller import canonical_variant
-    from ffotsmc_cli.run.lockstep import run_experiment
+    from ffotsmc_cli.run import run_experiment
 
     path, exp, text = _load(config)
     if variant is not None:
@@ -80,29 +80,15 @@ def run(
             raise _fail('--gui: only for plant.type = "pybullet"')
         exp = exp.model_copy(update={"plant": exp.plant.model_copy(update={"gui": True})})
     try:
-        if exp.plant.type == "can":
-            from ffotsmc_cli.run.realtime import run_hardware
-
-            res = run_hardware(
-                exp,
-                text,
-                variant=variant,
-                log_path=log,
-                dry_run=dry_run,
-                progress=None if not quiet else False,
-                config_label=str(path),
-            )
-        else:
-            if dry_run:
-                raise _fail('--dry-run: only for hardware plants (plant.type = "can")')
-            res = run_experiment(
-                exp,
-                text,
-                variant=variant,
-                log_path=log,
-                progress=None if not quiet else False,
-                config_label=str(path),
-            )
+        res = run_experiment(
+            exp,
+            text,
+            variant=variant,
+            log_path=log,
+            dry_run=dry_run,
+            progress=None if not quiet else False,
+            config_label=str(path),
+        )
     except ConfigError as exc:
         raise _fail(_with_path(path, exc)) from None
     except OSError as exc:
@@ -149,7 +135,7 @@ def compare(
     else:
         if len(inputs) != 1:
             raise _fail("compare takes one config (with --variants) or several .mcap logs")
-        from ffotsmc_cli.run.lockstep import run_variants
+        from ffotsmc_cli.run.compare import run_variants
 
         path, exp, text = _load(inputs[0])
         names = _variants_arg(variants)
@@ -203,9 +189,11 @@ def _emit(text: str, out: Path | None) -> None:
 @app.command()
 def validate(configs: list[str] = typer.Argument(..., help="Experiment files or built-in names.")) -> None:
     """Check experiment files; print one line per file, exit 2 if any is invalid."""
-    from ffotsmc_cli.run.setup import make_controller, make_trajectory
     from ffotsmc_cli.config import ConfigError, load_experiment
     from ffotsmc_cli.config.builtin import resolve_config
+    from ffotsmc_cli.plants.base import plant_class
+    from ffotsmc_cli.run.safety import check_reference
+    from ffotsmc_cli.run.setup import make_controller, make_trajectory, planned_samples, sample_reference
 
     bad = 0
     for c in configs:
@@ -214,13 +202,9 @@ def validate(configs: list[str] = typer.Argument(..., help="Experiment files or 
             exp, _ = load_experiment(path)
             traj = make_trajectory(exp)
             make_controller(exp)
-            if exp.plant.type == "can":  # the arm's safety limits, before it ever moves
-                from ffotsmc_cli.run.setup import duration_s
-                from ffotsmc_cli.run.lockstep import sample_reference
-                from ffotsmc_cli.run.realtime import check_reference
-
+            if plant_class(exp.plant.type).clock == "wall":  # the arm's limits, before it moves
                 h = exp.run.sample_time_s
-                ref = sample_reference(traj, round(duration_s(exp, traj) / h), h)
+                ref = sample_reference(traj, planned_samples(exp, traj), h)
                 check_reference(exp.plant, ref[0], ref[1], h)
         except ConfigError as exc:
             typer.echo(f"error: {_with_path(path, exc)}", err=True)

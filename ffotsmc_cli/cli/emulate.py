@@ -42,7 +42,7 @@ def emulate(
     from ffotsmc_cli.config import ConfigError
     from ffotsmc_cli.config.can import CanPlantConfig
     from ffotsmc_cli.plants.can.emulator import Emulator
-    from ffotsmc_cli.run.lockstep import StopFlag
+    from ffotsmc_cli.run.setup import StopFlag
 
     path, exp, _ = _load(config)
     plant = exp.plant

@@ -129,6 +129,15 @@ class WatchdogConfig(_Model):
     #: send/receive errors always stop it).
     max_error_frames: int = Field(0, ge=0)
 
+    def limit(self, h: float) -> tuple[float, str]:
+        """The bound (s) on each joint's feedback age at sample time h, and how to say it."""
+        limit_s = self.feedback_timeout_periods * h
+        text = f"{self.feedback_timeout_periods} periods = {limit_s * 1e3:.4g} ms"
+        if self.max_feedback_age_s is not None and self.max_feedback_age_s < limit_s:
+            limit_s = self.max_feedback_age_s
+            text = f"watchdog.max_feedback_age_s = {limit_s * 1e3:.4g} ms"
+        return limit_s, text
+
 
 class RealtimeConfig(_Model):
     """[plant.realtime]: scheduling of the wall-clock loop."""

@@ -332,3 +332,17 @@ class SlidingModeController:
         else:
             u_prev[:] = u
         return d
+
+    def applied(self, tau: NDArray[np.float64]) -> None:
+        """The torque the plant really applied this period, after its own limits.
+
+        The SPO's next update (16) takes the u of that torque, eq. (14) inverted:
+        u = (tau - Co xdot) / (Mo eta). Where the plant applied what was asked,
+        nothing changes (the u of the last :meth:`step` stands, to the bit).
+        """
+        d_tau = self.diag.tau
+        if tau is d_tau or not (tau != d_tau).any():
+            return
+        u_prev = self.spo.u_slot
+        np.subtract(tau, self._cx, out=u_prev)
+        u_prev *= self._inv_mo_eta

@@ -69,6 +69,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ffotsmc_cli.config.types import ConfigError
+from ffotsmc_cli.plants.base import KINEMATICS, Plant
 
 
 def _import_pybullet():  # noqa: ANN202
@@ -104,8 +105,10 @@ def _load(client: int, urdf: str) -> int:
         raise ConfigError(f"plant.urdf: PyBullet cannot load {urdf}: {exc}") from None
 
 
-class PyBulletArm:
-    """A URDF arm as a :class:`ffotsmc_cli.backends.Backend` (see module docstring)."""
+class PyBulletArm(Plant):
+    """A URDF arm as a lock-step :class:`~ffotsmc_cli.plants.base.Plant` (see module docstring)."""
+
+    capabilities = frozenset({KINEMATICS})
 
     def __init__(
         self,
@@ -353,7 +356,11 @@ class PyBulletArm:
             return p.multiplyTransforms(st[4], st[5], self.ee_offset, (0.0, 0.0, 0.0, 1.0))[0]
         return st[4]
 
-    # --- Backend protocol -----------------------------------------------------------
+    @classmethod
+    def from_config(cls, cfg: Any, h: float) -> PyBulletArm:
+        return from_config(cfg, h)
+
+    # --- Plant interface -----------------------------------------------------------
 
     def measure(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Encoder positions and velocities, delayed (arrays valid until ``apply``)."""
@@ -368,7 +375,7 @@ class PyBulletArm:
         """True end-effector position (m) at the instant of the measurement."""
         return self._E[(self._w - self._ee_delay) % self._L]
 
-    def apply(self, tau: NDArray[np.float64]) -> None:
+    def apply(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
         c, body, idx, z = self._c, self._body, self._idx, self._z
         n = self.n_joints
         tc = z[n : 2 * n]
@@ -400,6 +407,7 @@ class PyBulletArm:
             lag = self._k * self.h - (time.perf_counter() - self._wall0)
             if lag > 0:
                 time.sleep(lag)
+        return tc
 
     def _refresh(self) -> None:
         """Rebuild the matrices of the actuator model from M(q) (module docstring).
@@ -525,7 +533,7 @@ class PyBulletArm:
 
 
 def from_config(plant_cfg: Any, h: float) -> PyBulletArm:
-    """The backend of a validated ``[plant] type = "pybullet"`` section."""
+    """The plant of a validated ``[plant] type = "pybullet"`` section."""
     from ffotsmc_cli.config import per_joint
     from ffotsmc_cli.config.pybullet import IIWA_EE_LINK, IIWA_JOINTS
 

@@ -380,16 +380,16 @@ def _one_pass(
     delay,  # noqa: ANN001
     gains,
 ) -> Identification:  # noqa: ANN001
-    from ffotsmc_cli.run.setup import make_backend
     from ffotsmc_cli.config.types import ConfigError
+    from ffotsmc_cli.run.setup import make_lockstep_plant
 
     h = exp.run.sample_time_s
     notes: list[str] = []
-    backend = make_backend(exp)
+    backend = make_lockstep_plant(exp)
     try:
-        limits = getattr(backend, "joint_limits", None)
+        limits = backend.joint_limits()
         if limits is not None:
-            lo, hi = limits()
+            lo, hi = limits
             out = (pose < lo) | (pose > hi)
             if out.any():
                 j = int(np.argmax(out))
@@ -406,15 +406,15 @@ def _one_pass(
                     "amplitude reduced near the joint limits on joints "
                     + ", ".join(str(j + 1) for j in np.nonzero(shrink)[0])
                 )
-        lim = getattr(backend, "torque_limit", None)
+        lim = backend.torque_limit
         if lim is None and exp.controller.torque_limit is not None:
             lim = gains.torque_limit
         if delay is None:
-            d = np.asarray(getattr(backend, "delay_samples", 0))
+            d = np.asarray(backend.delay_samples)
             if d.size > 1 and np.any(d != d.flat[0]):
                 notes.append(f"joints have different delays {d.tolist()}; using the largest")
             delay = int(d.max())
-        weight = float(getattr(backend, "torque_weight", 0.5))
+        weight = float(backend.torque_weight)
         data = run_excitation(backend, pose, amp, duration_s, mo_guess, co_guess, bandwidth_hz, lim)
         names = list(backend.joint_names)
     finally:

@@ -1,4 +1,4 @@
-"""The 2 ms loop on the wall clock, for a CAN arm (``[plant] type = "can"``).
+"""The 2 ms loop on the wall clock, for a plant whose clock is the wall (a CAN arm).
 
 Before the bus opens
 --------------------
@@ -70,18 +70,15 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
-from numpy.typing import ArrayLike
 
-import ffotsmc_cli.config as C
 from ffotsmc_cli.analysis.mae import mae_deg_mm
-from ffotsmc_cli.run.setup import duration_s, make_controller, make_trajectory
-from ffotsmc_cli.config.can import CanPlantConfig, RealtimeConfig
-from ffotsmc_cli.control.controller import SlidingModeController, canonical_variant
-from ffotsmc_cli.logs import LogWriter
-from ffotsmc_cli.run.lockstep import RunResult, StopFlag, default_log_path, run_metadata, sample_reference
+from ffotsmc_cli.analysis.timing import timing_stats
+from ffotsmc_cli.config.can import RealtimeConfig
+from ffotsmc_cli.plants.base import PlantFault
+from ffotsmc_cli.run.safety import StopReport, stop_sequence
+from ffotsmc_cli.run.setup import RunResult, Session, StopFlag
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 
@@ -182,108 +179,6 @@ def _why(exc: BaseException) -> str:
 # --- timing statistics -----------------------------------------------------------------
 
 
-def period_jitter(period_s: ArrayLike, k: ArrayLike, h: float) -> np.ndarray:
-    """Per tick after the first: |period - its nominal length on the sample grid| (s).
-
-    ``period_s`` is the time from the previous tick's wake-up to this one's (the
-    log's column), ``k`` the ticks' sample indexes: a tick that follows skipped
-    releases is measured against ``(k_i - k_{i-1}) h``, not against h. The first
-    tick has no predecessor and no jitter. For a lock-step log (period = h, k
-    consecutive) every value is 0.
-    """
-    period = np.asarray(period_s, dtype=np.float64).reshape(-1)
-    kk = np.asarray(k, dtype=np.float64).reshape(-1)
-    if period.size < 2:
-        return np.empty(0)
-    return np.abs(period[1:] - np.diff(kk) * h)
-
-
-def timing_stats(
-    period_s: ArrayLike,
-    k: ArrayLike,
-    h: float,
-    *,
-    wake_lateness_s: ArrayLike | None = None,
-    cycle_s: ArrayLike | None = None,
-    compute_s: ArrayLike | None = None,
-    feedback_age_s: ArrayLike | None = None,
-    overrun: ArrayLike | None = None,
-) -> dict[str, float]:
-    """Timing statistics of a run's ticks, in us unless a count.
-
-    One definition for the run summary (``rt_loop``) and for a log read back
-    (``info``): period jitter is :func:`period_jitter`; wake-up latency is the
-    wake-up time minus the release it served (``wake_lateness_s``; not in the log);
-    cycle is wake-up to the last command frame; ``overrun`` counts flagged ticks.
-    Keys whose input is missing or empty are left out (``cycles`` is always there).
-    """
-    period = np.asarray(period_s, dtype=np.float64).reshape(-1)
-    out: dict[str, float] = {"cycles": float(period.size)}
-    us = 1e6
-    jitter = period_jitter(period, k, h)
-    if jitter.size:
-        p50, p99 = np.percentile(jitter, [50, 99])
-        out.update(jitter_p50_us=p50 * us, jitter_p99_us=p99 * us, jitter_max_us=jitter.max() * us)
-
-    def take(a: ArrayLike | None) -> np.ndarray | None:
-        if a is None:
-            return None
-        v = np.asarray(a, dtype=np.float64).reshape(-1)
-        v = v[np.isfinite(v)]
-        return v if v.size else None
-
-    lat = take(wake_lateness_s)
-    if lat is not None:
-        p50, p99 = np.percentile(lat, [50, 99])
-        out.update(latency_p50_us=p50 * us, latency_p99_us=p99 * us, latency_max_us=lat.max() * us)
-    cyc = take(cycle_s)
-    if cyc is not None:
-        out.update(cycle_p99_us=float(np.percentile(cyc, 99)) * us, cycle_max_us=cyc.max() * us)
-    comp = take(compute_s)
-    if comp is not None:
-        out["compute_p99_us"] = float(np.percentile(comp, 99)) * us
-    age = take(feedback_age_s)
-    if age is not None:
-        out.update(feedback_age_p50_us=float(np.median(age)) * us, feedback_age_max_us=age.max() * us)
-    if overrun is not None:
-        out["overrun_ticks"] = float(np.count_nonzero(np.asarray(overrun).reshape(-1)))
-    return out
-
-
-# --- the reference against the limits --------------------------------------------------
-
-
-def check_reference(
-    plant: CanPlantConfig, ref_x: np.ndarray, ref_v: np.ndarray, h: float, label: str = "trajectory"
-) -> None:
-    """Every sample of the reference inside ``[plant.safety]``, before the arm moves.
-
-    x_d within [position_min, position_max] and |xdot_d| strictly below
-    velocity_limit, per joint and sample; otherwise a one-line ConfigError naming
-    the joint, the first offending sample's time and value, and the limit.
-    """
-    s = plant.safety
-    names = plant.joint_names
-    pmin = np.array(plant.per_joint(s.position_min))
-    pmax = np.array(plant.per_joint(s.position_max))
-    vl = np.array(plant.per_joint(s.velocity_limit))
-    bad = ~((ref_x >= pmin) & (ref_x <= pmax))  # NaN is outside too
-    if bad.any():
-        k, j = (int(i) for i in np.argwhere(bad)[0])
-        raise C.ConfigError(
-            f"{label}: {names[j]} is at {ref_x[k, j]:.6g} rad at t = {k * h:.3f} s, outside "
-            f"plant.safety.position_min/position_max[{j}] = [{pmin[j]:g}, {pmax[j]:g}]; "
-            "the run would stop there"
-        )
-    bad = ~(np.abs(ref_v) < vl)
-    if bad.any():
-        k, j = (int(i) for i in np.argwhere(bad)[0])
-        raise C.ConfigError(
-            f"{label}: {names[j]} moves at {ref_v[k, j]:.6g} rad/s at t = {k * h:.3f} s, not below "
-            f"plant.safety.velocity_limit[{j}] = {vl[j]:g} rad/s; the run would stop there"
-        )
-
-
 # --- the loop --------------------------------------------------------------------------
 
 
@@ -295,83 +190,36 @@ class _Stop(Exception):
         self.status, self.reason = status, reason
 
 
-def run_hardware(
-    exp: C.Experiment,
-    config_text: str,
-    *,
-    variant: str | None = None,
-    log_path: str | Path | None = None,
-    dry_run: bool = False,
-    progress: bool | None = None,
-    config_label: str = "",
-    controller: SlidingModeController | None = None,
-) -> RunResult:
-    """Run one experiment on a CAN arm in real time, logging every tick.
+def run_realtime(session: Session, *, dry_run: bool = False, progress: bool | None = None) -> RunResult:
+    """Run a prepared session on a wall-clock plant in real time, logging every tick.
 
-    ``controller`` replaces the one built from the config (the tests use it to
-    inject a controller that goes non-finite). Raises :class:`ConfigError` for a
-    config, reference or bus that cannot be used; every stop after the bus is open
-    is a status of the returned :class:`RunResult` (``completed``, ``interrupted``,
-    ``safety_stop``), with the reason in the log's end record.
+    Every stop after the session is prepared is a status of the returned
+    :class:`RunResult` (``completed``, ``interrupted``, ``safety_stop``), with the
+    reason in the log's end record; the plant is closed in every case.
     """
-    from ffotsmc_cli.plants.can.arm import CanArm
-    from ffotsmc_cli.plants.can.emulator import Emulator
-
-    plant = exp.plant
-    if not isinstance(plant, CanPlantConfig):
-        raise C.ConfigError(f"plant.type: the real-time loop runs CAN plants, not {plant.type!r}")
-    variant = canonical_variant(variant or exp.controller.variant)
-    h = exp.run.sample_time_s
-    traj = make_trajectory(exp)
-    ctrl = controller if controller is not None else make_controller(exp, variant)
-    planned = round(duration_s(exp, traj) / h)
-    ref = sample_reference(traj, planned, h)
-    check_reference(plant, ref[0], ref[1], h)  # before anything is opened, let alone moved
     if progress is None:
         progress = sys.stderr.isatty()
-    arm = CanArm(plant, h)
-    emulator = writer = None
+    loop = _HardwareLoop(session, dry_run, progress)
     try:
-        if plant.emulate is not None and plant.emulate.in_process:
-            emulator = Emulator.from_config(plant, h)
-        path = Path(log_path) if log_path else default_log_path(exp)
-        meta = run_metadata(exp, variant, arm, planned, config_label)
-        meta.update(
-            interface=plant.interface,
-            channel=str(plant.channel),
-            dry_run=str(dry_run).lower(),
-            emulated="in-process" if emulator is not None else "no",
-        )
-        writer = LogWriter(
-            path,
-            n_joints=arm.n_joints,
-            with_ee=False,
-            metadata=meta,
-            config_text=config_text,
-            start_time_ns=time.time_ns(),
-            chunk_size=exp.log.chunk_size_bytes,
-        )
-        loop = _HardwareLoop(exp, arm, ctrl, ref, planned, writer, dry_run, progress)
-        loop.run(emulator)  # closes the log, whatever happens inside
+        loop.run()  # closes the log, whatever happens inside
     finally:
-        if writer is not None:
-            writer.finish("safety_stop", "setup failed before the first sample")  # no-op if closed
-        if emulator is not None:
-            emulator.stop()
-        arm.close()
-    return loop.result(str(path), variant, exp.name)
+        session.finish("safety_stop", "setup failed before the first sample")  # no-op if closed
+        session.plant.close()
+    return loop.result()
 
 
 class _HardwareLoop:
     """One run: the schedule, the checks, the stop sequence and the statistics."""
 
-    def __init__(self, exp, arm, ctrl, ref, planned, writer, dry_run, progress) -> None:  # noqa: ANN001
-        plant: CanPlantConfig = exp.plant
-        self.exp, self.arm, self.ctrl, self.writer = exp, arm, ctrl, writer
-        self.ref_x, self.ref_v, self.ref_a = ref
-        self.planned, self.dry_run, self.progress = planned, dry_run, progress
-        self.h = exp.run.sample_time_s
-        n = arm.n_joints
+    def __init__(self, session: Session, dry_run: bool, progress: bool) -> None:
+        exp = session.exp
+        plant = exp.plant
+        self.session = session
+        self.exp, self.arm, self.ctrl = exp, session.plant, session.controller
+        self.ref_x, self.ref_v, self.ref_a = session.ref_x, session.ref_v, session.ref_a
+        self.planned, self.dry_run, self.progress = session.planned, dry_run, progress
+        self.h = session.h
+        n = self.arm.n_joints
         s = plant.safety
         self.torque_limit = np.array(plant.per_joint(s.torque_limit))
         self.velocity_limit = np.array(plant.per_joint(s.velocity_limit))
@@ -383,13 +231,9 @@ class _HardwareLoop:
         self.max_start_error = s.max_start_error
         self.wd = plant.watchdog
         # The watchdog's bound on each joint's feedback age (s, wall clock).
-        self.wd_limit_s = self.wd.feedback_timeout_periods * self.h
-        self.wd_limit_text = f"{self.wd.feedback_timeout_periods} periods = {self.wd_limit_s * 1e3:.4g} ms"
-        if self.wd.max_feedback_age_s is not None and self.wd.max_feedback_age_s < self.wd_limit_s:
-            self.wd_limit_s = self.wd.max_feedback_age_s
-            self.wd_limit_text = f"watchdog.max_feedback_age_s = {self.wd_limit_s * 1e3:.4g} ms"
+        self.wd_limit_s, self.wd_limit_text = self.wd.limit(self.h)
         self.rt_cfg = plant.realtime
-        p = planned
+        p = self.planned
         # Per-tick statistics, preallocated so the loop only stores floats.
         self.k = np.zeros(p, dtype=np.int64)
         self.period = np.zeros(p)
@@ -404,22 +248,19 @@ class _HardwareLoop:
         self.skipped = 0
         self.slipped = 0
         self.status, self.reason = "completed", ""
-        self.hold_frames = 0
-        self.disable_frames = 0
-        self.hold_errors = 0
-        self.hold_note = ""
-        self.emulator_error = ""
+        self.stop = StopReport()
+        self.plant_error = ""
         self.rt = RealtimeState()
         self.wall_s = 0.0
 
     # The run ------------------------------------------------------------------------------
 
-    def run(self, emulator) -> None:  # noqa: ANN001
+    def run(self) -> None:
         wall0 = time.perf_counter()
         end_t = wall0
         try:
             # Overflow on the way to inf/NaN is caught by the checks below; numpy's
-            # warnings would only clutter the one-line reason (as in loop.py).
+            # warnings would only clutter the one-line reason (as in lockstep.py).
             with (
                 StopFlag() as stop,
                 realtime(self.rt_cfg) as rt,
@@ -427,8 +268,6 @@ class _HardwareLoop:
             ):
                 self.rt = rt
                 try:
-                    if emulator is not None:
-                        emulator.start()  # after realtime(): its thread inherits the scheduling
                     t0 = self._startup(stop)
                     self._control(stop, t0)
                 except _Stop as s:
@@ -441,53 +280,33 @@ class _HardwareLoop:
                     raise
                 finally:
                     end_t = time.perf_counter()
-                    self._safe_stop()
+                    if not self.dry_run:
+                        self.stop = stop_sequence(
+                            self.arm, self.safe_command, self.hold_s, self.hold_mode, self.h
+                        )
         finally:
             self.wall_s = end_t - wall0
-            if emulator is not None:
-                # Stopped here, not by the caller, so that its error (if it died)
-                # and the commands it got last are in before the log closes.
-                try:
-                    emulator.stop()
-                except Exception as exc:  # noqa: BLE001 - the log must still close
-                    emulator.stats.error = emulator.stats.error or f"{type(exc).__name__}: {exc}"
-                self._note_emulator(emulator.stats.error)
+            # Whatever runs beside the loop (an in-process emulated robot) stops
+            # here, so that its error, if it died, is in the log's end record.
+            self._note_plant_error(self.arm.halt())
             self._finish_log()
 
     def _startup(self, stop: StopFlag) -> float:
-        """Wait for every joint, synchronise, check the start; return t0 (perf_counter s).
+        """Start the plant, check the start; return t0 (perf_counter s).
 
-        Every refusal here is a ``startup:`` safety stop (or ``interrupted``),
-        bus errors included; nothing has been sent yet, so the stop only disables.
+        Every refusal here is a ``startup:`` safety stop (or ``interrupted``);
+        nothing has been sent yet, so the stop only disables.
         """
-        from ffotsmc_cli.plants.can.arm import SafetyFault
-
-        arm, h, wd = self.arm, self.h, self.wd
+        arm, h = self.arm, self.h
         try:
-            silent = arm.wait_for_all(wd.startup_timeout_s)
-            if silent:
-                raise _Stop(
-                    "safety_stop",
-                    f"startup: no feedback from {', '.join(silent)} within {wd.startup_timeout_s:g} s",
-                )
-            if stop.requested:
-                raise _Stop("interrupted", f"{stop.requested} before the first sample")
-            # Let the drives settle into their cadence (the first frames after a start
-            # come late), then put the releases at a fixed phase after it.
-            time.sleep(10 * h)
-            synced = arm.sync(wd.startup_timeout_s)
-        except SafetyFault as exc:
+            synced = arm.start(self.wd.startup_timeout_s)
+        except PlantFault as exc:
             raise _Stop("safety_stop", f"startup: {exc}") from None
-        if synced is None:
-            raise _Stop("safety_stop", "startup: feedback stopped during synchronisation")
         if stop.requested:
             raise _Stop("interrupted", f"{stop.requested} before the first sample")
-        fj = arm.fault_joint()
-        if fj is not None:
-            raise _Stop("safety_stop", f"startup: {arm.joint_names[fj]} drive reports FAULT")
-        x = arm.x
-        if not math.isfinite(float(x.sum() + arm.xdot.sum())):
-            raise _Stop("safety_stop", self._which("startup: non-finite feedback", x, arm.xdot))
+        x, xdot = arm.measure()
+        if not math.isfinite(float(x.sum() + xdot.sum())):
+            raise _Stop("safety_stop", self._which("startup: non-finite feedback", x, xdot))
         gap = np.abs(x - self.ref_x[0])
         j = int(np.argmax(gap))
         if gap[j] > self.max_start_error:
@@ -501,13 +320,11 @@ class _HardwareLoop:
         return synced + phase
 
     def _control(self, stop: StopFlag, t0: float) -> None:
-        arm, ctrl, writer = self.arm, self.ctrl, self.writer
+        arm, ctrl, log = self.arm, self.ctrl, self.session.log
         h, planned = self.h, self.planned
-        n = arm.n_joints
-        wd_n = self.wd.feedback_timeout_periods
         wd_s = self.wd_limit_s
         spin = self.rt_cfg.spin_s
-        ref_x, ref_v, ref_a = self.ref_x, self.ref_v, self.ref_a
+        ref_x, ref_a = self.ref_x, self.ref_a
         tl, vl = self.torque_limit, self.velocity_limit
         pmin, pmax = self.position_min, self.position_max
         k_arr, per_arr, lat_arr = self.k, self.period, self.latency
@@ -521,10 +338,9 @@ class _HardwareLoop:
         )
         dry = self.dry_run
         slip = self.rt_cfg.overrun == "slip"
-        check_enabled = not dry and any(jf.enabled_code is not None for jf in arm.codec.joints)
-        not_enabled = [0] * n
-        stalest = arm.stalest
-        sync_fb = arm.sync_feedback
+        feedback_age, health, saturated = arm.feedback_age, arm.health, arm.saturated
+        send = arm.check_command if dry else arm.apply
+        applied = ctrl.applied
         perf, sleep, wall_ns, wall = time.perf_counter, time.sleep, time.time_ns, time.time
         isfinite = math.isfinite
         prev_wake = t0 - h  # the first period counts from one period before t0
@@ -555,38 +371,25 @@ class _HardwareLoop:
                     if k >= planned:
                         break
                 deadline += skip * h
-            # 1. feedback (BusFault -> safety stop). Synchronous drives: wait for the
-            # answer to the last command set (bounded by the watchdog's limit).
+            # 1. feedback (PlantFault -> safety stop). Synchronous drives: the plant
+            # waits for the answer to the last command set (bounded by the watchdog).
             try:
-                x, xdot = arm.measure_set(wd_s) if sync_fb else arm.measure()
-            except Exception as exc:  # noqa: BLE001 - SafetyFault and its BusFault
+                x, xdot = arm.measure()
+            except PlantFault as exc:
                 raise _Stop("safety_stop", str(exc)) from None
             now_wall = wall()
             # 2. checks on the feedback. Watchdog: the stalest joint's newest fresh
             # frame, on the wall clock (a host stall counts in full).
-            j, age = stalest(now_wall)
+            j, age = feedback_age(now_wall)
             if age > wd_s:
                 raise _Stop(
                     "safety_stop",
                     f"watchdog: {arm.joint_names[j]} sent no fresh feedback for "
                     f"{age * 1e3:.4g} ms (limit {self.wd_limit_text})",
                 )
-            fj = arm.fault_joint()
-            if fj is not None:
-                raise _Stop("safety_stop", f"{arm.joint_names[fj]} drive reports FAULT")
-            if check_enabled and i >= wd_n:
-                for j in range(n):
-                    if arm.enabled(j) is False:
-                        not_enabled[j] += 1
-                        if not_enabled[j] >= wd_n:
-                            raise _Stop(
-                                "safety_stop",
-                                f"{arm.joint_names[j]} drive not enabled for "
-                                f"{not_enabled[j]} periods while commanded "
-                                "(emergency stop or drive fault?)",
-                            )
-                    else:
-                        not_enabled[j] = 0
+            why = health()
+            if why is not None:
+                raise _Stop("safety_stop", why)
             if not isfinite(float(x.sum() + xdot.sum())):
                 raise _Stop("safety_stop", self._which("non-finite feedback", x, xdot))
             if (x < pmin).any() or (x > pmax).any():
@@ -596,8 +399,15 @@ class _HardwareLoop:
                     f"position limit: {arm.joint_names[j]} at {x[j]:.6g} rad, "
                     f"limits [{pmin[j]:g}, {pmax[j]:g}]",
                 )
-            if arm.at_rail or (np.abs(xdot) > vl).any():
-                raise _Stop("safety_stop", self._velocity_reason(xdot))
+            rail = saturated(xdot)
+            if rail is not None:
+                raise _Stop("safety_stop", rail)
+            if (np.abs(xdot) > vl).any():
+                j = int(np.argmax(np.abs(xdot) > vl))
+                raise _Stop(
+                    "safety_stop",
+                    f"velocity limit: {arm.joint_names[j]} at {xdot[j]:.6g} rad/s, limit {vl[j]:g}",
+                )
             # 3. control
             c0 = perf()
             d = ctrl.step(x, xdot, ref_x[k], ref_a[k])
@@ -611,44 +421,17 @@ class _HardwareLoop:
                     "safety_stop",
                     f"torque limit: {arm.joint_names[j]} command {tau[j]:.6g} N m, limit {tl[j]:g}",
                 )
-            # 4. send
+            # 4. send (a dry run only checks what would go out)
             try:
-                if dry:
-                    arm.check_command(tau)
-                else:
-                    arm.send(tau)
-            except Exception as exc:  # noqa: BLE001 - SafetyFault and its BusFault
+                tau = send(tau)
+            except PlantFault as exc:
                 raise _Stop("safety_stop", str(exc)) from None
+            applied(tau)
             sent = perf()
             # 5. log
             late_send = sent > deadline + h
             overrun = skipped_now or late_send
-            writer.write(
-                k,
-                k * h,
-                (
-                    x,
-                    xdot,
-                    ref_x[k],
-                    ref_v[k],
-                    ref_a[k],
-                    d.e,
-                    d.s,
-                    d.u,
-                    tau,
-                    d.x1_hat,
-                    d.x2_hat,
-                    d.x3_hat,
-                    d.psi_hat,
-                ),
-                None,
-                None,
-                wake - prev_wake,
-                compute,
-                age,
-                overrun,
-                wall_ns(),
-            )
+            log(k, x, xdot, d, tau, None, wake - prev_wake, compute, age, overrun, wall_ns())
             k_arr[i] = k
             per_arr[i] = wake - prev_wake
             lat_arr[i] = late_raw
@@ -677,62 +460,11 @@ class _HardwareLoop:
                     return f"{what}: {names[j]} = {float(a[j])}"
         return what
 
-    def _velocity_reason(self, xdot: np.ndarray) -> str:
-        arm, vl = self.arm, self.velocity_limit
-        for j in range(arm.n_joints):
-            if arm.velocity_rail[j]:
-                sig = arm.codec.joints[j].names.velocity
-                return (
-                    f"velocity limit: {arm.joint_names[j]} reads {xdot[j]:.6g} rad/s, the rail of "
-                    f"{sig} (the true speed is at least that), limit {vl[j]:g}"
-                )
-        j = int(np.argmax(np.abs(xdot) > vl))
-        return f"velocity limit: {arm.joint_names[j]} at {xdot[j]:.6g} rad/s, limit {vl[j]:g}"
-
-    def _safe_stop(self) -> None:
-        """The stop sequence (never when dry): the hold, then enable = 0 for every joint.
-
-        No hold when nothing was ever sent with enable = 1: drives this run never
-        enabled must not be powered by its stop. ``hold_mode = "constant"`` re-sends
-        safe_command each period for hold_s; ``"ramp"`` goes linearly from the last
-        torque sent to safe_command over hold_s (the last frame is safe_command).
-        """
-        if self.dry_run:
-            return
-        arm, h = self.arm, self.h
-        n = arm.n_joints
-        if not arm.commanded:
-            self.hold_note = "no command had been sent: no hold, only enable = 0"
-            periods = 0
-        else:
-            periods = max(1, math.ceil(self.hold_s / h - 1e-9)) if self.hold_s > 0 else 0
-        ramp = self.hold_mode == "ramp"
-        start = np.array(arm.last_torque())
-        safe = self.safe_command
-        t0 = time.perf_counter()
-        for m in range(periods):
-            delay = t0 + m * h - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            with suppress(Exception):
-                arm.poll()  # keep the receive queue short; errors do not matter now
-            tau = start + (safe - start) * ((m + 1) / periods) if ramp else safe
-            try:
-                arm.send(tau, enable=True)
-                self.hold_frames += n
-            except Exception:  # noqa: BLE001 - a dead bus: keep trying until the hold ends
-                self.hold_errors += 1
-        try:
-            arm.send(np.zeros(n), enable=False)
-            self.disable_frames += n
-        except Exception:  # noqa: BLE001
-            self.hold_errors += 1
-
-    def _note_emulator(self, error: str) -> None:
-        """An in-process emulated robot that died: its error joins the stop reason."""
+    def _note_plant_error(self, error: str) -> None:
+        """What ran beside the loop and died (an in-process emulated robot) joins the reason."""
         if not error:
             return
-        self.emulator_error = error
+        self.plant_error = error
         note = f"emulator stopped: {error}"
         self.reason = f"{self.reason}; {note}" if self.reason else note
 
@@ -760,12 +492,10 @@ class _HardwareLoop:
         out["late_sends"] = float(late_sends)
         out["skipped_periods"] = float(self.skipped)
         out["slipped_periods"] = float(self.slipped)
+        out.update({k: float(v) for k, v in arm.counters().items()})
         out.update(
-            frames_rx=float(arm.frames_rx),
-            stale_frames=float(arm.stale_frames),
-            error_frames=float(arm.error_frames),
-            hold_frames=float(self.hold_frames),
-            disable_frames=float(self.disable_frames),
+            hold_frames=float(self.stop.hold_frames),
+            disable_frames=float(self.stop.disable_frames),
             sched_fifo=float(self.rt.fifo),
             memory_locked=float(self.rt.locked),
         )
@@ -775,17 +505,18 @@ class _HardwareLoop:
         return mae_deg_mm(self.errors[: self.done], list(self.arm.revolute), list(self.arm.joint_names))
 
     def _hold_text(self) -> str:
+        st = self.stop
         if self.dry_run:
             return "none (dry run)"
-        if self.hold_note:
+        if st.note:
             return (
-                f"{self.hold_frames} safe-command frames: {self.hold_note} "
-                f"({self.disable_frames} frames), {self.hold_errors} send error(s)"
+                f"{st.hold_frames} safe-command frames: {st.note} "
+                f"({st.disable_frames} frames), {st.errors} send error(s)"
             )
         how = "ramp from the last torque sent" if self.hold_mode == "ramp" else "constant"
         return (
-            f"{self.hold_frames} safe-command frames over {self.hold_s:g} s ({how}), then "
-            f"{self.disable_frames} enable = 0 frames, {self.hold_errors} send error(s)"
+            f"{st.hold_frames} safe-command frames over {self.hold_s:g} s ({how}), then "
+            f"{st.disable_frames} enable = 0 frames, {st.errors} send error(s)"
         )
 
     def _finish_log(self) -> None:
@@ -797,22 +528,11 @@ class _HardwareLoop:
             "hold": self._hold_text(),
             "realtime": self.rt.summary(),
         }
-        if self.emulator_error:
-            extra["emulator_error"] = self.emulator_error
-        self.writer.finish(self.status, self.reason, extra=extra)
+        if self.plant_error:
+            extra["emulator_error"] = self.plant_error
+        self.session.finish(self.status, self.reason, extra=extra)
 
-    def result(self, path: str, variant: str, name: str) -> RunResult:
-        return RunResult(
-            name=name,
-            variant=variant,
-            log_path=path,
-            samples=self.done,
-            planned_samples=self.planned,
-            h=self.h,
-            status=self.status,
-            reason=self.reason,
-            wall_s=self.wall_s,
-            joint_names=list(self.arm.joint_names),
-            mae=self.mae(),
-            timing=self.timing(),
+    def result(self) -> RunResult:
+        return self.session.result(
+            self.status, self.reason, self.done, self.wall_s, self.mae(), timing=self.timing()
         )

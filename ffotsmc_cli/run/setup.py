@@ -1,42 +1,43 @@
-"""From a validated config to live objects: plant, trajectory, controller.
+"""One place prepares a run: from a validated config to a :class:`Session`.
 
-The only module that knows both the config models and the runtime classes.
+``prepare(exp, config_text, variant)`` builds everything a loop needs, in an order
+that refuses bad input before anything moves: the reference (sampled up front, so
+the loop only takes rows), the controller, the safety check of the reference
+against a wall-clock plant's limits (before its bus is opened), the plant (from the
+registry, ``plants/base.py``), the desired end-effector path (one batch of forward
+kinematics, where the plant has them), the metadata and the log writer. The loop
+is then chosen by the plant's clock (``run/__init__.py``), never by ``plant.type``.
+
+Every loop writes a tick with :meth:`Session.log` and ends with
+:meth:`Session.finish`; both loops, ``identify`` and ``compare`` go through here.
 """
 
 from __future__ import annotations
 
+import json
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
 import numpy as np
+from numpy.typing import NDArray
 
 import ffotsmc_cli.config as C
-from ffotsmc_cli.plants.base import Backend
-from ffotsmc_cli.control.controller import Gains, SlidingModeController, canonical_variant
+from ffotsmc_cli import __version__
+from ffotsmc_cli.control.controller import Diagnostics, Gains, SlidingModeController, canonical_variant
 from ffotsmc_cli.control.observer import SPOGains
 from ffotsmc_cli.control.trajectory import ConstantReference, SineReference, Trajectory
+from ffotsmc_cli.logs import LogWriter, git_revision
+from ffotsmc_cli.plants.base import KINEMATICS, Plant, make_plant, plant_class
 
-
-def make_backend(exp: C.Experiment) -> Backend:
-    h = exp.run.sample_time_s
-    plant = exp.plant
-    if isinstance(plant, C.SisoPlantConfig):
-        from ffotsmc_cli.plants import siso as siso
-
-        d = plant.disturbance
-        if isinstance(d, C.SineDisturbance):
-            dist = siso.sine(d.amplitude, d.frequency_rad_s, d.phase_rad)
-        elif isinstance(d, C.ConstantDisturbance):
-            dist = siso.constant(d.value)
-        elif isinstance(d, C.StepDisturbance):
-            dist = siso.step(d.value, d.time_s)
-        else:
-            dist = siso.none()
-        return siso.SisoPlant(plant.m, plant.c, h, dist, plant.x0, plant.v0, plant.substeps)
-    if isinstance(plant, C.PyBulletPlantConfig):
-        from ffotsmc_cli.plants import pybullet as pybullet_sim
-
-        return pybullet_sim.from_config(plant, h)
-    raise C.ConfigError(
-        f"plant.type: {plant.type!r} is a hardware plant, run by the real-time loop, not in lock-step"
-    )
+# --- the parts of a run, from the config ---------------------------------------------
 
 
 def make_trajectory(exp: C.Experiment) -> Trajectory:
@@ -99,3 +100,276 @@ def duration_s(exp: C.Experiment, trajectory: Trajectory) -> float:
     if trajectory.duration_s is not None:
         return trajectory.duration_s
     return 5.0
+
+
+def planned_samples(exp: C.Experiment, trajectory: Trajectory) -> int:
+    return round(duration_s(exp, trajectory) / exp.run.sample_time_s)
+
+
+def sample_reference(traj: Trajectory, samples: int, h: float) -> tuple[NDArray, NDArray, NDArray]:
+    """x_d, xdot_d, xddot_d at t = k h for k < samples, each (samples, n)."""
+    n = traj.n_joints
+    out = np.empty((3, samples, n))
+    for k in range(samples):
+        x, v, a = traj.sample(k * h)
+        out[0, k], out[1, k], out[2, k] = x, v, a
+    return out[0], out[1], out[2]
+
+
+def make_lockstep_plant(exp: C.Experiment) -> Plant:
+    """The config's plant, for work that drives it in lock-step (identification)."""
+    cls = _plant_class(exp)
+    if cls.clock != "lockstep":
+        raise C.ConfigError(
+            f"plant.type: {exp.plant.type!r} runs on the wall clock; this needs a simulated plant"
+        )
+    return make_plant(exp.plant, exp.run.sample_time_s)
+
+
+def _plant_class(exp: C.Experiment) -> type[Plant]:
+    try:
+        return plant_class(exp.plant.type)
+    except ValueError as exc:
+        raise C.ConfigError(f"plant.type: {exc}") from None
+
+
+# --- what a run reports ----------------------------------------------------------------
+
+
+@dataclass
+class RunResult:
+    """What a finished run reports (picklable, for parallel compare)."""
+
+    name: str
+    variant: str
+    log_path: str
+    samples: int
+    planned_samples: int
+    h: float
+    status: str
+    reason: str
+    wall_s: float
+    joint_names: list[str]
+    mae: dict[str, float] = field(default_factory=dict)  # row -> deg or mm
+    #: Per joint: revolute (MAE in deg) or prismatic (mm).
+    revolute: list[bool] = field(default_factory=list)
+    #: Loop timing statistics (wall-clock runs): e.g. jitter_p50_us, missed_deadlines.
+    timing: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def duration_s(self) -> float:
+        return self.samples * self.h
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.duration_s / self.wall_s if self.wall_s > 0 else math.inf
+
+
+class StopFlag:
+    """Set by SIGINT (and SIGTERM) while a run is active; restores handlers after."""
+
+    def __init__(self) -> None:
+        self.requested: str | None = None
+        self._old: dict[int, object] = {}
+
+    def _handler(self, signum: int, frame: object) -> None:
+        self.requested = signal.Signals(signum).name
+
+    def __enter__(self) -> StopFlag:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)  # type: ignore[arg-type]
+
+
+def utc_stamp() -> str:
+    return datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+
+
+def default_log_path(exp: C.Experiment, log_dir: str | None = None) -> Path:
+    base = Path(log_dir or exp.log.dir) / f"{exp.name}-{utc_stamp()}.mcap"
+    path, i = base, 1
+    while path.exists():
+        path = base.with_name(f"{base.stem}-{i}.mcap")
+        i += 1
+    return path
+
+
+def run_metadata(
+    exp: C.Experiment, variant: str, plant: Plant, planned: int, config_label: str
+) -> dict[str, str]:
+    """The ``ffotsmc`` metadata record of a run's log (see ``logs/``)."""
+    n = exp.n_joints
+    orders = exp.controller.orders_for(variant).per_joint(n)
+    meta = {
+        "name": exp.name,
+        "version": __version__,
+        "git_revision": git_revision(Path(__file__).resolve().parent),
+        "variant": variant,
+        "sample_time_s": repr(exp.run.sample_time_s),
+        "n_joints": str(n),
+        "joint_names": json.dumps(list(plant.joint_names)),
+        "revolute": json.dumps(list(plant.revolute)),
+        "plant": exp.plant.type,
+        "config": config_label,
+        "orders": json.dumps({k: v.tolist() for k, v in orders.items()}),
+        "planned_samples": str(planned),
+        "started_utc": datetime.now(UTC).isoformat(),
+        "python": sys.version.split()[0],
+        "pid": str(os.getpid()),
+    }
+    meta.update({k: str(v) for k, v in plant.log_metadata().items()})
+    return meta
+
+
+# --- the session -----------------------------------------------------------------------
+
+
+@dataclass
+class Session:
+    """A prepared run: the plant, controller, sampled reference, metadata and log writer."""
+
+    exp: C.Experiment
+    variant: str
+    plant: Plant
+    controller: SlidingModeController
+    ref_x: NDArray[np.float64]
+    ref_v: NDArray[np.float64]
+    ref_a: NDArray[np.float64]
+    #: Desired end-effector path (planned, 3) in m, where the plant has kinematics.
+    ref_ee: NDArray[np.float64] | None
+    writer: LogWriter
+    log_path: Path
+    metadata: dict[str, str]
+
+    @property
+    def h(self) -> float:
+        return self.exp.run.sample_time_s
+
+    @property
+    def planned(self) -> int:
+        return self.ref_x.shape[0]
+
+    @property
+    def name(self) -> str:
+        return self.exp.name
+
+    def log(
+        self,
+        k: int,
+        x: NDArray[np.float64],
+        xdot: NDArray[np.float64],
+        d: Diagnostics,
+        tau: NDArray[np.float64],
+        ee: NDArray[np.float64] | None,
+        period_s: float,
+        compute_s: float,
+        feedback_age_s: float = 0.0,
+        overrun: bool = False,
+        log_time_ns: int | None = None,
+    ) -> None:
+        """Write tick k: state, reference, the controller's signals and the applied ``tau``."""
+        self.writer.write(
+            k,
+            k * self.h,
+            (
+                x,
+                xdot,
+                self.ref_x[k],
+                self.ref_v[k],
+                self.ref_a[k],
+                d.e,
+                d.s,
+                d.u,
+                tau,
+                d.x1_hat,
+                d.x2_hat,
+                d.x3_hat,
+                d.psi_hat,
+            ),
+            ee,
+            None if ee is None else self.ref_ee[k],
+            period_s,
+            compute_s,
+            feedback_age_s,
+            overrun,
+            log_time_ns,
+        )
+
+    def finish(self, status: str, reason: str, extra: dict[str, Any] | None = None) -> None:
+        """Close the log with how the run ended (idempotent)."""
+        self.writer.finish(status, reason, extra=extra)
+
+    def result(
+        self,
+        status: str,
+        reason: str,
+        samples: int,
+        wall_s: float,
+        mae: dict[str, float],
+        timing: dict[str, float] | None = None,
+    ) -> RunResult:
+        return RunResult(
+            name=self.name,
+            variant=self.variant,
+            log_path=str(self.log_path),
+            samples=samples,
+            planned_samples=self.planned,
+            h=self.h,
+            status=status,
+            reason=reason,
+            wall_s=wall_s,
+            joint_names=list(self.plant.joint_names),
+            mae=mae,
+            revolute=list(self.plant.revolute),
+            timing=timing or {},
+        )
+
+
+def prepare(
+    exp: C.Experiment,
+    config_text: str,
+    variant: str | None = None,
+    *,
+    log_path: str | Path | None = None,
+    config_label: str = "",
+    controller: SlidingModeController | None = None,
+    extra_metadata: dict[str, str] | None = None,
+) -> Session:
+    """Everything a loop needs for one run (module docstring). The plant is connected;
+    on any failure here it is closed again and nothing is left open."""
+    from ffotsmc_cli.run.safety import check_reference
+
+    variant = canonical_variant(variant or exp.controller.variant)
+    h = exp.run.sample_time_s
+    cls = _plant_class(exp)
+    traj = make_trajectory(exp)
+    ctrl = controller if controller is not None else make_controller(exp, variant)
+    planned = planned_samples(exp, traj)
+    ref_x, ref_v, ref_a = sample_reference(traj, planned, h)
+    if cls.clock == "wall":  # the arm's limits, before its bus is even opened
+        check_reference(exp.plant, ref_x, ref_v, h)
+    plant = make_plant(exp.plant, h)
+    try:
+        plant.connect()
+        ref_ee = plant.forward_kinematics(ref_x) if KINEMATICS in plant.capabilities else None
+        meta = run_metadata(exp, variant, plant, planned, config_label)
+        meta.update(extra_metadata or {})
+        path = Path(log_path) if log_path else default_log_path(exp)
+        writer = LogWriter(
+            path,
+            n_joints=plant.n_joints,
+            with_ee=ref_ee is not None,
+            metadata=meta,
+            config_text=config_text,
+            start_time_ns=time.time_ns(),
+            chunk_size=exp.log.chunk_size_bytes,
+        )
+    except BaseException:
+        plant.close()
+        raise
+    return Session(exp, variant, plant, ctrl, ref_x, ref_v, ref_a, ref_ee, writer, path, meta)

@@ -8,10 +8,10 @@ Three layers, as in the config (``config_can.py``):
   into drive units (encoder counts, counts/s, status codes) and back. All packing
   is cantools' (``Message.encode`` / ``decode``); nothing here touches bytes;
 * :class:`CanArm` knows joints and SI units (rad, rad/s, N m) and is a
-  :class:`~ffotsmc_cli.backends.Backend`: ``measure()`` drains the receive queue
+  :class:`~ffotsmc_cli.plants.base.WallClockPlant`: ``measure()`` drains the receive queue
   and returns the newest feedback of every joint, ``apply(tau)`` sends one
   command frame per joint. It does not schedule anything: the wall-clock loop
-  (``rt_loop.py``) calls it once per period.
+  (``run/realtime.py``) calls it once per period.
 
 The emulated robot (``emulator.py``) uses the same codec and unit mapping from the
 drives' side, so both ends agree by construction.
@@ -51,7 +51,7 @@ from numpy.typing import NDArray
 
 from ffotsmc_cli.config.can import CanPlantConfig, SignalNames
 from ffotsmc_cli.config.types import ConfigError
-from ffotsmc_cli.plants.base import BackendError
+from ffotsmc_cli.plants.base import PlantFault, WallClockPlant
 
 #: SocketCAN error class bit for bus-off (linux/can/error.h, CAN_ERR_BUSOFF).
 CAN_ERR_BUSOFF = 0x40
@@ -61,11 +61,11 @@ TWO_PI = 2.0 * math.pi
 VELOCITY_HEADROOM = 0.9
 
 
-class SafetyFault(RuntimeError):
+class SafetyFault(PlantFault):
     """A condition of the arm or the bus that must stop the run (one-line reason)."""
 
 
-class BusFault(SafetyFault, BackendError):
+class BusFault(SafetyFault):
     """The bus failed: a send/receive error, bus state ERROR, or a bus-off frame."""
 
 
@@ -266,7 +266,7 @@ class ArmCodec:
             sig[nm.enable] = 1 if enable else 0
         if nm.command_counter:
             sig[nm.command_counter] = counter % jf.command_counter_mod
-        # strict=False: ranges were checked by the caller (CanArm._check_command) in
+        # strict=False: ranges were checked by the caller (CanArm.command_units) in
         # joint units, with a message that names the joint.
         data = jf.command.encode(sig, strict=False)
         return can.Message(
@@ -346,8 +346,13 @@ class JointMap:
 # --- the backend -------------------------------------------------------------------------
 
 
-class CanArm:
-    """A CAN arm as a :class:`~ffotsmc_cli.backends.Backend` (see the module docstring)."""
+class CanArm(WallClockPlant):
+    """A CAN arm as a :class:`~ffotsmc_cli.plants.base.WallClockPlant` (module docstring).
+
+    The bus is opened by :meth:`connect` (or given); with ``[plant.emulate]
+    in_process = true`` the emulated robot is built there too, on its own end of
+    the bus, and started by :meth:`start`.
+    """
 
     def __init__(self, cfg: CanPlantConfig, h: float, bus: can.BusABC | None = None) -> None:
         self.cfg = cfg
@@ -371,8 +376,13 @@ class CanArm:
                     f"[{lo:g}, {hi:g}]"
                 )
         self._check_velocity_signal(cfg)
-        self.bus = bus if bus is not None else open_bus(cfg)
+        self.bus = bus
         self._closed = False
+        self._emulator: Any = None
+        self.watchdog_s, _ = cfg.watchdog.limit(self.h)
+        self._not_enabled = [0] * n
+        self._health_calls = 0
+        self._check_enabled = any(jf.enabled_code is not None for jf in self.codec.joints)
         self.x = np.zeros(n)
         self.xdot = np.zeros(n)
         #: Time (s, epoch) of each joint's newest fresh frame; -inf before the first.
@@ -408,6 +418,106 @@ class CanArm:
         self.frames_tx = 0
         self._fault_code = [jf.fault_code for jf in self.codec.joints]
         self._poll_no = 0
+
+    @classmethod
+    def from_config(cls, cfg: CanPlantConfig, h: float) -> CanArm:
+        return cls(cfg, h)
+
+    def connect(self) -> None:
+        """Open the bus (ConfigError, one line, if it cannot be); build the in-process emulator."""
+        if self.bus is None:
+            self.bus = open_bus(self.cfg)
+        em = self.cfg.emulate
+        if em is not None and em.in_process and self._emulator is None:
+            from ffotsmc_cli.plants.can.emulator import Emulator
+
+            self._emulator = Emulator.from_config(self.cfg, self.h)
+
+    def log_metadata(self) -> dict[str, str]:
+        return {
+            "interface": self.cfg.interface,
+            "channel": str(self.cfg.channel),
+            "emulated": "in-process" if self._emulator is not None else "no",
+        }
+
+    def start(self, timeout_s: float) -> float:
+        """Wait for every joint, let the drives settle, synchronise; refuse a faulted drive."""
+        if self._emulator is not None:
+            # Started here, inside the loop's real-time setup: its thread inherits it.
+            self._emulator.start()
+        silent = self.wait_for_all(timeout_s)
+        if silent:
+            raise PlantFault(f"no feedback from {', '.join(silent)} within {timeout_s:g} s")
+        # Let the drives settle into their cadence (the first frames after a start
+        # come late), then put the releases at a fixed phase after it.
+        time.sleep(10 * self.h)
+        synced = self.sync(timeout_s)
+        if synced is None:
+            raise PlantFault("feedback stopped during synchronisation")
+        fj = self.fault_joint()
+        if fj is not None:
+            raise PlantFault(f"{self.joint_names[fj]} drive reports FAULT")
+        return synced
+
+    def feedback_age(self, now_s: float) -> tuple[int, float]:
+        return self.stalest(now_s)
+
+    def health(self) -> str | None:
+        """A drive in FAULT, or one that stays out of ENABLED while commanded for
+        ``watchdog.feedback_timeout_periods`` periods (an emergency stop, a drive fault)."""
+        fj = self.fault_joint()
+        if fj is not None:
+            return f"{self.joint_names[fj]} drive reports FAULT"
+        self._health_calls += 1
+        wd_n = self.cfg.watchdog.feedback_timeout_periods
+        if self._check_enabled and self.commanded and self._health_calls > wd_n:
+            count = self._not_enabled
+            for j in range(self.n_joints):
+                if self.enabled(j) is False:
+                    count[j] += 1
+                    if count[j] >= wd_n:
+                        return (
+                            f"{self.joint_names[j]} drive not enabled for {count[j]} periods "
+                            "while commanded (emergency stop or drive fault?)"
+                        )
+                else:
+                    count[j] = 0
+        return None
+
+    def saturated(self, xdot: NDArray[np.float64]) -> str | None:
+        if not self.at_rail:
+            return None
+        vl = self.cfg.per_joint(self.cfg.safety.velocity_limit)
+        j = self.velocity_rail.index(True)
+        sig = self.codec.joints[j].names.velocity
+        return (
+            f"velocity limit: {self.joint_names[j]} reads {xdot[j]:.6g} rad/s, the rail of "
+            f"{sig} (the true speed is at least that), limit {vl[j]:g}"
+        )
+
+    def disable(self) -> None:
+        self.send(np.zeros(self.n_joints), enable=False)
+
+    def last_applied(self) -> NDArray[np.float64]:
+        return np.array(self.last_torque())
+
+    def counters(self) -> dict[str, float]:
+        return {
+            "frames_rx": float(self.frames_rx),
+            "stale_frames": float(self.stale_frames),
+            "error_frames": float(self.error_frames),
+        }
+
+    def halt(self) -> str:
+        """Stop the in-process emulated robot, if any; return its error ('' if none)."""
+        em = self._emulator
+        if em is None:
+            return ""
+        try:
+            em.stop()
+        except Exception as exc:  # noqa: BLE001 - the log must still close
+            em.stats.error = em.stats.error or f"{type(exc).__name__}: {exc}"
+        return em.stats.error
 
     # Feedback --------------------------------------------------------------------------
 
@@ -584,10 +694,13 @@ class CanArm:
         code = self.codec.joints[j].enabled_code
         return None if code is None else self.status[j] == code
 
-    # Backend protocol ----------------------------------------------------------------------
-
     def measure(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Newest position (rad) and velocity (rad/s) of every joint (arrays owned here)."""
+        """Newest position (rad) and velocity (rad/s) of every joint (arrays owned here).
+
+        Synchronous drives: first wait, at most the watchdog's limit, for every
+        joint's answer to the last command set (:meth:`measure_set`)."""
+        if self.sync_feedback:
+            return self.measure_set(self.watchdog_s)
         self.poll()
         return self.x, self.xdot
 
@@ -609,11 +722,18 @@ class CanArm:
             got[j] = False
         return self.x, self.xdot
 
-    def apply(self, tau: NDArray[np.float64]) -> None:
-        """Send one command frame per joint (enabled). Raises SafetyFault/BusFault."""
+    def apply(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Send one command frame per joint (enabled); return the torque the frames carry
+        (tau at the DBC's resolution). Raises SafetyFault/BusFault."""
         self.send(tau, enable=True)
+        return self.last_applied()
 
-    def check_command(self, tau: NDArray[np.float64] | list[float]) -> list[float]:
+    def check_command(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The torque :meth:`apply` would send for ``tau``; SafetyFault if it does not fit."""
+        units = self.command_units(tau)
+        return np.array([self.map.torque(j, u) for j, u in enumerate(units)])
+
+    def command_units(self, tau: NDArray[np.float64] | list[float]) -> list[float]:
         """tau (N m) -> drive units; SafetyFault if one does not fit its DBC signal."""
         units = [self.map.command_units(j, float(tau[j])) for j in range(self.n_joints)]
         for j, u in enumerate(units):
@@ -628,7 +748,7 @@ class CanArm:
     def send(self, tau: NDArray[np.float64] | list[float], enable: bool = True) -> None:
         """Check every joint's command first, then send them all (never a partial set
         that fails a check; a bus error may still cut a set short)."""
-        units = self.check_command(tau)
+        units = self.command_units(tau)
         self._cmd_counter += 1
         enc = self.codec.encode_command
         send = self.bus.send
@@ -650,10 +770,9 @@ class CanArm:
         """The torques (N m) of the newest set sent with enable = 1 (zeros before any)."""
         return [self.map.torque(j, u) for j, u in enumerate(self._last_units)]
 
-    def end_effector(self) -> None:
-        return None
-
     def close(self) -> None:
         if not self._closed:
             self._closed = True
-            self.bus.shutdown()
+            self.halt()
+            if self.bus is not None:
+                self.bus.shutdown()

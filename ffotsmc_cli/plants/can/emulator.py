@@ -6,7 +6,7 @@ default the run's sample time) it
 1. takes the newest command frame of every joint;
 2. if every joint is commanded, enabled and its command is fresher than
    ``command_timeout_s``, holds those torques over one period and advances the
-   simulated arm (``Backend.apply``); otherwise its drives are disabled and the
+   simulated arm (``Plant.apply``); otherwise its drives are disabled and the
    brakes hold the arm still (a drive powers up braked and brakes again when the
    controller goes quiet, as real ones do);
 3. sends one feedback frame per joint: encoder counts, velocity, status
@@ -60,7 +60,8 @@ import can
 import numpy as np
 from numpy.typing import NDArray
 
-from ffotsmc_cli.plants.base import Backend
+from ffotsmc_cli.plants.base import Plant, make_plant
+from ffotsmc_cli.plants.siso import SisoPlant
 from ffotsmc_cli.plants.can.arm import CAN_ERR_BUSOFF, ArmCodec, JointMap, open_bus
 from ffotsmc_cli.config.can import (
     BusOffFault,
@@ -79,67 +80,11 @@ from ffotsmc_cli.config.types import ConfigError
 MAX_CATCH_UP = 20
 
 
-class DecoupledPlant:
-    """n independent copies of eq. (36), m_j x'' + c_j x' = tau_j + bias_j, as one backend.
-
-    Integrated exactly over each period with tau held (zero-order hold): with
-    a = c/m, F = (tau + bias)/m and E = exp(-a h),
-
-        v+ = E v + (1 - E) F/a,    x+ = x + h F/a + (v - F/a)(1 - E)/a,
-
-    and the limits a -> 0 for a frictionless joint. Vectorised over the joints:
-    in-process the emulator shares the interpreter with the control loop, so its
-    tick must be short (a Python RK4 per joint costs ~0.5 ms per period).
-    """
-
-    def __init__(self, cfg: DecoupledPlantConfig, n: int, h: float) -> None:
-        from ffotsmc_cli.config import per_joint
-
-        m = np.array(per_joint(cfg.m, n))
-        c = np.array(per_joint(cfg.c, n))
-        self.n_joints = n
-        self.joint_names = [f"joint{j + 1}" for j in range(n)]
-        self.revolute = [True] * n
-        self.h = float(h)
-        self.m, self.bias = m, np.array(per_joint(cfg.bias, n))
-        self.x = np.array(per_joint(cfg.x0, n))
-        self.v = np.zeros(n)
-        a = c / m
-        small = a * h < 1e-9
-        e = np.exp(-a * h)
-        safe_a = np.where(small, 1.0, a)
-        # v+ = E v + G F,  x+ = x + P v + Q F  (exact, per joint)
-        self._E = e
-        self._G = np.where(small, h, (1 - e) / safe_a)
-        self._P = np.where(small, h, (1 - e) / safe_a)
-        self._Q = np.where(small, h * h / 2, (h - (1 - e) / safe_a) / safe_a)
-
-    def measure(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        return self.x.copy(), self.v.copy()
-
-    def apply(self, tau: NDArray[np.float64]) -> None:
-        f = (tau + self.bias) / self.m
-        self.x = self.x + self._P * self.v + self._Q * f
-        self.v = self._E * self.v + self._G * f
-
-    def end_effector(self) -> None:
-        return None
-
-    def close(self) -> None:
-        pass
-
-
-def make_sim_backend(em: EmulatorConfig, n: int, h: float) -> Backend:
-    """The simulated arm behind the emulator."""
+def make_sim_backend(em: EmulatorConfig, n: int, h: float) -> Plant:
+    """The simulated arm behind the emulator: eq. (36) per joint, or a lock-step plant."""
     if isinstance(em.plant, DecoupledPlantConfig):
-        return DecoupledPlant(em.plant, n, h)
-    try:
-        from ffotsmc_cli.plants import pybullet as pybullet_sim
-    except ModuleNotFoundError as exc:
-        raise ConfigError(
-            f'plant.emulate.plant: the PyBullet backend is not available ({exc}); use type = "decoupled"'
-        ) from None
-    return pybullet_sim.from_config(em.plant, h)
+        return SisoPlant.decoupled(em.plant, n, h)
+    return make_plant(em.plant, h)
 
 
 @dataclass
@@ -172,7 +117,7 @@ class Emulator:
 
     def __init__(
         self,
-        plant: Backend,
+        plant: Plant,
         codec: ArmCodec,
         joint_map: JointMap,
         bus: can.BusABC,
