@@ -12,7 +12,17 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BeforeValidator,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from ffotsmc_cli.config.types import (
     ConfigError,
@@ -85,7 +95,50 @@ class SisoPlantConfig(_Model):
 from ffotsmc_cli.config.can import CanPlantConfig  # noqa: E402
 from ffotsmc_cli.config.pybullet import CsvTrajectoryConfig, PyBulletPlantConfig, WaypointTrajectoryConfig  # noqa: E402
 
-PlantConfig = Annotated[SisoPlantConfig | PyBulletPlantConfig | CanPlantConfig, Field(discriminator="type")]
+#: The plant types whose config models live here; any other type names a plug-in plant.
+BUILTIN_PLANTS = ("siso", "pybullet", "can")
+
+
+def _plant_tag(v: Any) -> str | None:
+    t = v.get("type") if isinstance(v, dict) else getattr(v, "type", None)
+    if t is None:
+        return None
+    return t if t in BUILTIN_PLANTS else "plugin"
+
+
+def _plugin_plant(v: Any, info: ValidationInfo) -> Any:
+    """A plug-in plant's table, validated by the model its class declares (plants/base.py)."""
+    from ffotsmc_cli.plants.base import plant_class
+
+    if not isinstance(v, dict):
+        return v  # already a validated model (a copy of an Experiment)
+    try:
+        cls = plant_class(str(v["type"]))
+    except ValueError as exc:
+        raise ValueError(f"plant.type: {exc}") from None
+    model = cls.config_model
+    if model is None:
+        raise ValueError(f"plant.type: {cls.__module__}.{cls.__qualname__} declares no config_model")
+    try:
+        cfg = model.model_validate(v, context=info.context)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        loc = ".".join(str(p) for p in ("plant", *err["loc"]))
+        raise ValueError(f"{loc}: {err['msg']} (given: {err.get('input')!r})") from None
+    if not isinstance(getattr(cfg, "n_joints", None), int):
+        raise ValueError(f"plant: {model.__qualname__} must give n_joints (an int)")
+    return cfg
+
+
+PlantConfig = Annotated[
+    Annotated[SisoPlantConfig, Tag("siso")]
+    | Annotated[PyBulletPlantConfig, Tag("pybullet")]
+    | Annotated[CanPlantConfig, Tag("can")]
+    | Annotated[Any, BeforeValidator(_plugin_plant), Tag("plugin")],
+    Discriminator(
+        _plant_tag, custom_error_type="union_tag_not_found", custom_error_context={"discriminator": "type"}
+    ),
+]
 
 
 # --- trajectories ---------------------------------------------------------------
