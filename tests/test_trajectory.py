@@ -216,7 +216,7 @@ BAD_CSV = [
 
 @pytest.mark.parametrize("text,words", BAD_CSV, ids=[w[0] for _, w in BAD_CSV])
 def test_bad_csv_files_give_one_line_with_the_line_number(tmp_path, text, words):
-    from ffotsmc_cli.config.pybullet import LimitsConfig
+    from ffotsmc_cli.config.trajectory import LimitsConfig
 
     path = _write(tmp_path, text, "bad.csv")
     lim = LimitsConfig(position_min=[-170.0], position_max=[170.0], velocity_max=[1e6])

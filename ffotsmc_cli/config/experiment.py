@@ -28,7 +28,6 @@ from ffotsmc_cli.config.types import (
     ConfigError,
     check_len as _check_len,
     per_joint as per_joint,  # re-exported: build.py uses config.per_joint
-    FloatList,
     NonNegativeList,
     PositiveList,
     UnitIntervalList,
@@ -93,7 +92,14 @@ class SisoPlantConfig(_Model):
 
 
 from ffotsmc_cli.config.can import CanPlantConfig  # noqa: E402
-from ffotsmc_cli.config.pybullet import CsvTrajectoryConfig, PyBulletPlantConfig, WaypointTrajectoryConfig  # noqa: E402
+from ffotsmc_cli.config.pybullet import PyBulletPlantConfig  # noqa: E402
+from ffotsmc_cli.config.trajectory import (  # noqa: E402, F401 - re-exported
+    ConstantTrajectory,
+    CsvTrajectoryConfig,
+    SineTrajectory,
+    TrajectoryConfig,
+    WaypointTrajectoryConfig,
+)
 
 #: The plant types whose config models live here; any other type names a plug-in plant.
 BUILTIN_PLANTS = ("siso", "pybullet", "can")
@@ -138,31 +144,6 @@ PlantConfig = Annotated[
     Discriminator(
         _plant_tag, custom_error_type="union_tag_not_found", custom_error_context={"discriminator": "type"}
     ),
-]
-
-
-# --- trajectories ---------------------------------------------------------------
-
-
-class ConstantTrajectory(_Model):
-    """x_d constant (a regulator, as the paper's SISO case with x_d = 0)."""
-
-    type: Literal["constant"]
-    position: FloatList = Field(default_factory=lambda: [0.0])
-
-
-class SineTrajectory(_Model):
-    """x_d = offset + amplitude sin(2 pi frequency t), per joint."""
-
-    type: Literal["sine"]
-    amplitude: FloatList
-    frequency_hz: PositiveList
-    offset: FloatList = Field(default_factory=lambda: [0.0])
-
-
-TrajectoryConfig = Annotated[
-    ConstantTrajectory | SineTrajectory | WaypointTrajectoryConfig | CsvTrajectoryConfig,
-    Field(discriminator="type"),
 ]
 
 

@@ -67,16 +67,17 @@ import csv
 import math
 import tomllib
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import Field, ValidationError
+from pydantic import ValidationError
 
-from ffotsmc_cli.config.types import ConfigError, FloatList, _Model
+from ffotsmc_cli.config.trajectory import Waypoint, WaypointFile
+from ffotsmc_cli.config.types import ConfigError
 
 if TYPE_CHECKING:
-    from ffotsmc_cli.config.pybullet import LimitsConfig
+    from ffotsmc_cli.config.trajectory import LimitsConfig
 
 
 class Trajectory(Protocol):
@@ -197,29 +198,6 @@ class PiecewiseQuintic:
 # --- waypoint files ------------------------------------------------------------------
 
 
-class _Waypoint(_Model):
-    name: str = ""
-    time_s: float = Field(ge=0)
-    position: list[float]
-    dwell_s: float = Field(0.0, ge=0)
-    via: bool = False
-    velocity: list[float] | None = None
-
-
-class _Limits(_Model):
-    position_min: FloatList
-    position_max: FloatList
-    velocity_max: FloatList
-    acceleration_max: FloatList | None = None
-
-
-class _WaypointFile(_Model):
-    description: str = ""
-    units: Literal["deg", "rad"]
-    limits: _Limits
-    waypoint: list[_Waypoint] = Field(min_length=2)
-
-
 def _per_joint(value: list[float], n: int, where: str) -> NDArray[np.float64]:
     if len(value) == 1:
         return np.full(n, float(value[0]))
@@ -228,7 +206,7 @@ def _per_joint(value: list[float], n: int, where: str) -> NDArray[np.float64]:
     return np.asarray(value, dtype=np.float64)
 
 
-def _wp_label(i: int, wp: _Waypoint) -> str:
+def _wp_label(i: int, wp: Waypoint) -> str:
     return f"waypoint {i + 1}" + (f" ({wp.name!r})" if wp.name else "")
 
 
@@ -258,7 +236,7 @@ def load_waypoints(path: str | Path, n_joints: int, time_scale: float = 1.0) -> 
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
     try:
-        f = _WaypointFile.model_validate(data)
+        f = WaypointFile.model_validate(data)
     except ValidationError as exc:
         msg = format_validation_error(exc, data)
         # pydantic counts list items from 0; the file's reader counts waypoints from 1.
@@ -585,7 +563,7 @@ def _check_samples(p: Path, line_nos: list[int], x, v, a, limits: LimitsConfig, 
 
 def from_config(cfg: Any, n_joints: int) -> Trajectory:
     """A waypoint or CSV trajectory from its validated config section."""
-    from ffotsmc_cli.config.pybullet import CsvTrajectoryConfig, WaypointTrajectoryConfig
+    from ffotsmc_cli.config.trajectory import CsvTrajectoryConfig, WaypointTrajectoryConfig
 
     if isinstance(cfg, WaypointTrajectoryConfig):
         return load_waypoints(cfg.file, n_joints, cfg.time_scale)
