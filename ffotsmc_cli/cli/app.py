@@ -19,6 +19,9 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    # Plain help: docstrings show [plant.emulate] and the like literally, not as markup.
+    rich_markup_mode=None,
+    context_settings={"help_option_names": ["-h", "--help"]},
 )
 
 
@@ -250,6 +253,29 @@ def _register_commands() -> None:
 
     for module in (identify, emulate, view):
         module.register(app)
+    for command in app.registered_commands:
+        _plain_metavars(command.callback)
+
+
+#: How a value reads in help, by the parameter's annotation (typer's default is <str>).
+_METAVARS = {"str": "TEXT", "float": "NUMBER", "int": "INT", "Path": "PATH", "list[str]": "TEXT"}
+
+
+def _plain_metavars(callback) -> None:  # noqa: ANN001
+    """Arguments read as their names (CONFIG), values as TEXT, NUMBER or PATH; flags as nothing."""
+    import inspect
+
+    from typer.models import ArgumentInfo, OptionInfo
+
+    for name, param in inspect.signature(callback).parameters.items():
+        info = param.default
+        if not isinstance(info, (ArgumentInfo, OptionInfo)) or info.metavar is not None:
+            continue
+        kind = str(param.annotation).replace(" | None", "").replace("typing.", "")
+        if isinstance(info, ArgumentInfo):
+            info.metavar = name.upper()
+        elif kind != "bool":
+            info.metavar = _METAVARS.get(kind, "TEXT")
 
 
 _register_commands()
