@@ -395,18 +395,17 @@ def _foreign_mcap(path: Path) -> None:
         w.finish()
 
 
-def _corrupt_chunk(src: Path, dst: Path) -> None:
+def _corrupt_run_record(src: Path, dst: Path) -> None:
+    """Flip a bit of the run record's opcode: the only record that says what the run was."""
     data = bytearray(src.read_bytes())
     offset = 8
-    while data[offset] != 0x06:  # first chunk record
+    while data[offset] != 0x0C:  # the first metadata record is the run record
         offset += 9 + struct.unpack_from("<Q", data, offset + 1)[0]
-    length = struct.unpack_from("<Q", data, offset + 1)[0]
-    mid = offset + 9 + length // 2
-    data[mid : mid + 16] = bytes(16)  # zero a stretch of compressed bytes
+    data[offset] ^= 0x40
     dst.write_bytes(bytes(data))
 
 
-BAD_FILES = ("missing", "directory", "empty", "text", "garbage", "foreign", "corrupt")
+BAD_FILES = ("missing", "directory", "fifo", "empty", "text", "garbage", "foreign", "corrupt")
 
 
 @pytest.fixture(scope="module")
@@ -414,6 +413,7 @@ def bad_files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     d = tmp_path_factory.mktemp("bad")
     files = {name: d / f"{name}.mcap" for name in BAD_FILES}
     files["directory"].mkdir()
+    os.mkfifo(files["fifo"])  # reading it would wait for a writer forever
     files["empty"].write_bytes(b"")
     files["text"].write_text("time,x\n0,1\n")
     rng = np.random.default_rng(1)
@@ -421,13 +421,14 @@ def bad_files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     _foreign_mcap(files["foreign"])
     good = d / "good.mcap"
     write_log(good, samples=200)
-    _corrupt_chunk(good, files["corrupt"])
+    _corrupt_run_record(good, files["corrupt"])
     return files
 
 
 EXPECTED = {
     "missing": "not found",
     "directory": "directory",
+    "fifo": "not a regular file",
     "empty": "not an MCAP file",
     "text": "not an MCAP file",
     "garbage": "MCAP",

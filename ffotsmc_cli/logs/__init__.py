@@ -1,4 +1,56 @@
-"""One MCAP file per run: message schemas, the writer used in the loop, the reader."""
+"""One MCAP file per run: message schemas (schema), the writer used in the loop (writer),
+the reader (reader), the code's revision for the run record (provenance)."""
 
-from ffotsmc_cli.logs.legacy import *  # noqa: F403
-from ffotsmc_cli.logs.legacy import JOINT_SIGNALS, LogError, LogWriter, RunLog, read_log  # noqa: F401
+from ffotsmc_cli.logs.provenance import git_revision
+from ffotsmc_cli.logs.reader import MAX_CHUNK_BYTES, LogError, RunLog, read_log
+from ffotsmc_cli.logs.schema import (
+    CDR_LE_HEADER,
+    CONFIG_ATTACHMENT,
+    EE_SIGNALS,
+    END_STATUSES,
+    JOINT_SIGNALS,
+    JOINT_STATE_MSGDEF,
+    JOINT_STATE_SCHEMA,
+    JOINT_STATE_TOPIC,
+    LIBRARY,
+    MCAP_MAGIC,
+    META_END,
+    META_RUN,
+    TICK_SCHEMA,
+    TICK_TOPIC,
+    TIMING_SIGNALS,
+    JointStateEncoder,
+    joint_state_names,
+    schema_dtype,
+    tick_schema,
+)
+from ffotsmc_cli.logs.writer import CHUNK_COMPRESSION, LogWriter
+
+__all__ = [
+    "CDR_LE_HEADER",
+    "CHUNK_COMPRESSION",
+    "CONFIG_ATTACHMENT",
+    "EE_SIGNALS",
+    "END_STATUSES",
+    "JOINT_SIGNALS",
+    "JOINT_STATE_MSGDEF",
+    "JOINT_STATE_SCHEMA",
+    "JOINT_STATE_TOPIC",
+    "LIBRARY",
+    "MAX_CHUNK_BYTES",
+    "MCAP_MAGIC",
+    "META_END",
+    "META_RUN",
+    "TICK_SCHEMA",
+    "TICK_TOPIC",
+    "TIMING_SIGNALS",
+    "JointStateEncoder",
+    "LogError",
+    "LogWriter",
+    "RunLog",
+    "git_revision",
+    "joint_state_names",
+    "read_log",
+    "schema_dtype",
+    "tick_schema",
+]

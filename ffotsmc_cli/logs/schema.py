@@ -1,0 +1,243 @@
+"""What an ffotsmc log holds: topics, message schemas (ros2msg text), their CDR layout.
+
+Format
+------
+* Topic ``/ffotsmc/tick``, schema ``ffotsmc_msgs/msg/ControlTick`` (encoding
+  ``ros2msg``), messages in ROS 2 CDR (``cdr``, little endian). The schema text in
+  the file is the whole description: Foxglove, Rerun's MCAP importer and any
+  ros2msg decoder read it with no code of ours. All fields are float64 arrays of
+  fixed length (n_joints), float64/uint64 scalars and one trailing uint8, so the
+  CDR payload is the 4-byte encapsulation header followed by the values in
+  order, with no padding. See :func:`tick_schema` for the field list, and
+  :func:`schema_dtype` for the numpy view of a payload.
+* Topic ``/joint_states``, schema ``sensor_msgs/msg/JointState`` (ros2msg, CDR):
+  the same tick's measured position, velocity and applied torque under the
+  robot's URDF joint names, so tools that know the message work unchanged
+  (Rerun's MCAP importer turns it into per-joint series; Foxglove's panels and
+  ``ros2 bag play`` into robot_state_publisher take it as any ROS 2 recording).
+  ROS 2's own message was chosen over ``foxglove.JointStates`` because it keeps
+  the file in one encoding family (ros2msg/CDR, the ``ros2`` profile), which
+  every consumer of the first topic already decodes, and because ROS tooling
+  accepts it. :class:`JointStateEncoder` writes it without a generic serialiser.
+* Message ``log_time`` is the run's start (UTC, ns) plus the control time, so a
+  simulated run replays on robot time and a hardware run on wall-clock time.
+* Attachment ``config.toml``: the experiment file exactly as run.
+* Metadata ``ffotsmc``: package version, git revision, variant, sample time,
+  joint names and kinds, config name, ``n_joints`` and ``with_ee`` (enough to
+  rebuild the tick layout of a file killed before its first chunk), and what the
+  backend adds (``urdf``, ``urdf_joint_names``, ``end_effector_link``).
+* Metadata ``ffotsmc.end``: how the run ended (one of :data:`END_STATUSES`:
+  ``completed``, ``interrupted``, ``diverged``, ``safety_stop``, ``crashed``, an
+  unexpected error in the loop), why, ``samples`` (the number of ticks written)
+  and ``next_k`` (one past the last tick's sample index), which the reader checks
+  against the ticks it found.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import struct
+from collections.abc import Sequence
+
+import numpy as np
+
+TICK_TOPIC = "/ffotsmc/tick"
+TICK_SCHEMA = "ffotsmc_msgs/msg/ControlTick"
+JOINT_STATE_TOPIC = "/joint_states"
+JOINT_STATE_SCHEMA = "sensor_msgs/msg/JointState"
+META_RUN = "ffotsmc"
+META_END = "ffotsmc.end"
+CONFIG_ATTACHMENT = "config.toml"
+CDR_LE_HEADER = b"\x00\x01\x00\x00"
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+#: The MCAP header's ``library`` field of our files.
+LIBRARY = "ffotsmc"
+
+#: Per-joint signals of every tick, in message order, with their meaning.
+JOINT_SIGNALS: dict[str, str] = {
+    "x": "measured joint position (rad or m)",
+    "xdot": "measured joint velocity",
+    "x_d": "desired position",
+    "xdot_d": "desired velocity",
+    "xddot_d": "desired acceleration",
+    "e": "tracking error x - x_d, eq. (5)",
+    "s": "sliding variable, eq. (18)",
+    "u": "equivalent control input u, eq. (27)",
+    "tau": "applied torque (N m) or force (N), eq. (14), after limits",
+    "x1_hat": "SPO position estimate, eq. (16)",
+    "x2_hat": "SPO velocity estimate, eq. (16)",
+    "x3_hat": "SPO third state, eq. (16)",
+    "psi_hat": "SPO perturbation estimate, eq. (16)",
+}
+#: Cartesian signals, present when the backend knows the end effector.
+EE_SIGNALS: dict[str, str] = {
+    "ee": "actual end-effector position in the base frame (m)",
+    "ee_d": "desired end-effector position (m)",
+}
+TIMING_SIGNALS: dict[str, str] = {
+    "period_s": "time since the previous tick (s)",
+    "compute_s": "controller compute time of this tick (s)",
+    "feedback_age_s": "age of the oldest joint feedback used (s; 0 in simulation)",
+}
+
+END_STATUSES = ("completed", "interrupted", "diverged", "safety_stop", "crashed")
+
+
+def tick_schema(n_joints: int, with_ee: bool) -> str:
+    """ros2msg text of ControlTick for ``n_joints`` joints."""
+    lines = [
+        "# One control tick of ffotsmc (the controller of eqs. (18), (27), (14) and the SPO (16)).",
+        "# Joint quantities: rad, rad/s, rad/s^2 for revolute joints; torque in N m.",
+        "uint64 k  # sample index since the start of the run",
+        "float64 t  # control time since the start of the run (s)",
+    ]
+    for name, doc in JOINT_SIGNALS.items():
+        lines.append(f"float64[{n_joints}] {name}  # {doc}")
+    if with_ee:
+        for name, doc in EE_SIGNALS.items():
+            lines.append(f"float64[3] {name}  # {doc}")
+    for name, doc in TIMING_SIGNALS.items():
+        lines.append(f"float64 {name}  # {doc}")
+    lines.append("uint8 overrun  # 1 if this tick missed its deadline")
+    return "\n".join(lines) + "\n"
+
+
+#: sensor_msgs/msg/JointState with its dependencies, in the concatenated form
+#: ROS 2 tools write into MCAP files (definitions separated by ``=`` lines and
+#: ``MSG:`` headers), so a decoder needs nothing but this text.
+JOINT_STATE_MSGDEF = """\
+# The state of a set of torque-controlled joints (ROS 2 sensor_msgs/msg/JointState).
+# Written by ffotsmc: position = measured x, velocity = measured xdot, effort = applied tau.
+std_msgs/Header header
+string[] name
+float64[] position
+float64[] velocity
+float64[] effort
+
+================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+
+================================================================================
+MSG: builtin_interfaces/Time
+int32 sec
+uint32 nanosec
+"""
+
+
+def _align(offset: int, n: int) -> int:
+    return (offset + n - 1) // n * n
+
+
+class JointStateEncoder:
+    """CDR (XCDR1, little endian) encoder of sensor_msgs/msg/JointState for fixed names.
+
+    Everything but the stamp and the three float64 arrays is the same in every
+    message, so it is serialised once here: a message is then one struct pack,
+    a join of the three arrays' bytes. CDR aligns each primitive to its size, counted
+    from the end of the 4-byte encapsulation header; with a fixed number of
+    fixed names every padding is fixed too.
+    """
+
+    def __init__(self, names: Sequence[str]) -> None:
+        n = len(names)
+        self.n = n
+        body = bytearray(struct.pack("<iI", 0, 0))  # stamp, filled per message
+        body += struct.pack("<I", 1) + b"\x00"  # frame_id = "" (length includes NUL)
+        body += bytes(_align(len(body), 4) - len(body))
+        body += struct.pack("<I", n)
+        for name in names:
+            raw = name.encode("utf-8")
+            body += bytes(_align(len(body), 4) - len(body))
+            body += struct.pack("<I", len(raw) + 1) + raw + b"\x00"
+        body += bytes(_align(len(body), 4) - len(body))
+        body += struct.pack("<I", n)  # position count
+        pad = _align(len(body), 8) - len(body)
+        body += bytes(pad)
+        self.prefix = bytes(body[8:])  # after the stamp, up to the position values
+        # After n float64 the offset is a multiple of 8: count (4) + 4 padding bytes.
+        self.between = struct.pack("<I", n) + bytes(4)
+        self._stamp = struct.Struct("<iI")
+        self.size = 4 + len(body) + 3 * 8 * n + 2 * 8
+
+    def encode(self, stamp_ns: int, position: bytes, velocity: bytes, effort: bytes) -> bytes:
+        """One CDR payload (with its encapsulation header); the arrays as n little-endian float64."""
+        sec, nsec = divmod(stamp_ns, 1_000_000_000)
+        return b"".join(
+            (
+                CDR_LE_HEADER,
+                self._stamp.pack(sec, nsec),
+                self.prefix,
+                position,
+                self.between,
+                velocity,
+                self.between,
+                effort,
+            )
+        )
+
+
+_TYPES = {"float64": "<f8", "uint64": "<u8", "uint8": "u1", "int32": "<i4", "float32": "<f4"}
+_FIELD = re.compile(r"^\s*(\w+)(?:\[([0-9]{1,6})\])?\s+(\w+)\s*(?:#.*)?$")
+#: Bounds on what a ControlTick schema may declare, so that a crafted file cannot make
+#: the reader build a gigantic record type: far above any arm (7 joints: 96 values).
+MAX_SCHEMA_BYTES = 64 * 1024
+MAX_ARRAY_LENGTH = 4096
+MAX_TICK_BYTES = 1 << 20
+
+
+def schema_dtype(schema_text: str) -> np.dtype:
+    """numpy dtype of a ControlTick CDR payload (after the 4-byte header).
+
+    Only the fixed-size subset this module writes is accepted; alignment is
+    checked, so the packed dtype equals the CDR layout. Anything else (another
+    type, a misaligned or repeated field, no fields, sizes beyond the bounds
+    above) raises :class:`LogError` with one line.
+    """
+    # reader.py imports this module, so its error class is imported here, late.
+    from ffotsmc_cli.logs.reader import LogError
+
+    if len(schema_text) > MAX_SCHEMA_BYTES:
+        raise LogError(f"{TICK_SCHEMA} schema of {len(schema_text)} characters (at most {MAX_SCHEMA_BYTES})")
+    fields: list[tuple] = []
+    names: set[str] = set()
+    offset = 0
+    for raw in schema_text.splitlines():
+        line = raw.split("#", 1)[0].strip()
+        if not line:
+            continue
+        m = _FIELD.match(line)
+        if not m or m.group(1) not in _TYPES:
+            raise LogError(f"unsupported field in {TICK_SCHEMA} schema: {raw.strip()[:60]!r}")
+        typ, count, name = m.group(1), m.group(2), m.group(3)
+        if name in names:
+            raise LogError(f"field {name} appears twice in the {TICK_SCHEMA} schema")
+        names.add(name)
+        dt = np.dtype(_TYPES[typ])
+        if offset % dt.itemsize:
+            raise LogError(f"schema field {name} is not CDR-aligned")
+        n = 1 if count is None else int(count)
+        if not 0 < n <= MAX_ARRAY_LENGTH:
+            raise LogError(f"schema field {name} has {n} elements (1 to {MAX_ARRAY_LENGTH} allowed)")
+        fields.append((name, dt) if count is None else (name, dt, (n,)))
+        offset += dt.itemsize * n
+        if offset > MAX_TICK_BYTES:
+            raise LogError(f"{TICK_SCHEMA} schema describes more than {MAX_TICK_BYTES} bytes per message")
+    if not fields:
+        raise LogError(f"{TICK_SCHEMA} schema has no fields")
+    return np.dtype(fields)
+
+
+def joint_state_names(metadata: dict[str, str], n_joints: int) -> list[str]:
+    """Names for /joint_states: the URDF's joint names when the backend gave them
+    (Foxglove matches JointState names against the URDF), else the run's joint names."""
+    for key in ("urdf_joint_names", "joint_names"):
+        try:
+            names = json.loads(metadata.get(key, "") or "null")
+        except (TypeError, ValueError):
+            continue
+        if isinstance(names, list) and len(names) == n_joints and all(isinstance(s, str) for s in names):
+            return names
+    return [f"joint{j + 1}" for j in range(n_joints)]

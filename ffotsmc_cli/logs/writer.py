@@ -1,0 +1,552 @@
+"""The log writer used inside the 2 ms loop: LogWriter over a hand-written chunked MCAP writer.
+
+Decisions
+---------
+* Messages are grouped in LZ4-compressed chunks of ``chunk_size`` bytes
+  (``[log] chunk_size_bytes``, default 256 KiB uncompressed). The file is written
+  with unbuffered ``os.write`` calls, and only when a chunk or a top-level record
+  is complete, so each finished chunk is in the operating system as soon as it is
+  complete; nothing of the data section waits in a user-space buffer.
+* Crash guarantee: a process killed outright (SIGKILL, a crash of the
+  interpreter) loses at most the chunk being filled, i.e. at most ``chunk_size``
+  bytes of messages, plus the closing records (end status, indexes).
+  :func:`ffotsmc_cli.logs.read_log` reads every complete chunk of such a file and
+  reports it as truncated. An operating-system crash or power cut can lose more:
+  there is no fsync per chunk, which would stall the loop.
+* The run metadata, the config attachment, the schemas and the channels are
+  written as top-level records before the first chunk (the MCAP spec allows it;
+  they are repeated in the summary), so a file killed in its first chunk still
+  says what it was and names its topics.
+* The file is created with ``O_CREAT | O_EXCL`` unless ``overwrite=True``; an
+  existing file raises :class:`FileExistsError` before anything is written. A
+  failed or short write raises :class:`OSError` with a one-line message.
+* Why not ``mcap.writer.Writer``: the project's rule is to switch to it if it
+  keeps the crash guarantee and costs at most 2 us per tick more than this
+  writer. It keeps the guarantee only over a stream that is not a ``RawIOBase``
+  (it wraps a raw file in a ``BufferedWriter``, whose buffer holds the tail of
+  the last chunk), and it writes the schemas and channels into the first chunk
+  (a file killed in it names no topics). Its cost per tick is what fails the
+  rule: it builds a ``Message`` record object and serialises it field by field
+  into a ``BytesIO`` per ``add_message``, two messages per tick, where this writer
+  does one struct pack and one append per tick. ``benchmarks/bench_log.py``
+  measures both (the numbers are in its output and in ``docs/viewing.md``).
+  Every record other than the messages (header, schemas, chunks, indexes,
+  summary, footer) is serialised by the ``mcap.records`` classes, so the file
+  layout is the library's.
+* Chunk compression is LZ4, not zstd: the chunk is compressed inside one tick of
+  the 2 ms loop, and LZ4 is the faster codec, so the smaller stall. Both are
+  MCAP's well-known compressions, read by Foxglove, Rerun and every MCAP library.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import math
+import os
+import struct
+import zlib
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import lz4.frame
+import numpy as np
+from numpy.typing import NDArray
+
+from ffotsmc_cli.logs.schema import (
+    CDR_LE_HEADER,
+    CONFIG_ATTACHMENT,
+    END_STATUSES,
+    JOINT_SIGNALS,
+    JOINT_STATE_MSGDEF,
+    JOINT_STATE_SCHEMA,
+    JOINT_STATE_TOPIC,
+    LIBRARY,
+    MCAP_MAGIC,
+    META_END,
+    META_RUN,
+    TICK_SCHEMA,
+    TICK_TOPIC,
+    JointStateEncoder,
+    joint_state_names,
+    schema_dtype,
+    tick_schema,
+)
+
+
+class _UnbufferedFile:
+    """The log's output: every ``write`` is an ``os.write`` to the descriptor.
+
+    Nothing waits in a user-space buffer (a BufferedWriter would hold up to 8 KiB,
+    i.e. the tail of the last finished chunk, that a SIGKILL would take with it). The
+    writer only writes when it finishes a chunk or a top-level record, never per
+    message, so this costs nothing in the tick.
+
+    The file is created exclusively (``O_EXCL``) unless ``overwrite``: an existing
+    log is never replaced by accident, and the error comes before any byte is
+    written. A write that fails (``ENOSPC``, ``EFBIG`` past ``RLIMIT_FSIZE``) or
+    writes nothing raises an :class:`OSError` naming the file, and every later
+    write raises it again: nothing is appended after a hole, so the file ends on
+    the last complete record (or inside the one that failed, which the reader
+    reports as a truncation).
+    """
+
+    def __init__(self, path: Path, overwrite: bool = False) -> None:
+        flags = os.O_WRONLY | os.O_CREAT | getattr(os, "O_CLOEXEC", 0)
+        flags |= os.O_TRUNC if overwrite else os.O_EXCL
+        self.path = path
+        self._fd = os.open(path, flags, 0o644)
+        self._pos = 0
+        self._error: OSError | None = None
+
+    def _fail(self, code: int, why: str) -> OSError:
+        self._error = OSError(code, f"{why} at byte {self._pos} of the log", str(self.path))
+        return self._error
+
+    def write(self, data: bytes | bytearray | memoryview) -> int:
+        if self._error is not None:
+            raise OSError(self._error.errno, self._error.strerror, self._error.filename)
+        view = memoryview(data).cast("B")
+        total = len(view)
+        while view:
+            try:
+                n = os.write(self._fd, view)
+            except OSError as exc:
+                raise self._fail(exc.errno or errno.EIO, exc.strerror or str(exc)) from None
+            if n <= 0:
+                raise self._fail(errno.ENOSPC, "write wrote nothing (disk full?)")
+            # A short count is legal (a signal, a file about to hit its size limit):
+            # the loop writes the rest, and the next os.write reports the real error.
+            view = view[n:]
+            self._pos += n
+        return total
+
+    def tell(self) -> int:
+        return self._pos
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+
+#: Chunk compression (see the module docstring: the faster codec is the smaller stall).
+CHUNK_COMPRESSION = "lz4"
+
+
+def _compress(records: bytes) -> bytes:
+    # lz4.frame is imported with this module: imported on the first chunk flush, its
+    # first import would stall that tick of the 2 ms loop by milliseconds.
+    if CHUNK_COMPRESSION == "lz4":
+        return lz4.frame.compress(records)
+    import zstandard
+
+    return zstandard.ZstdCompressor(level=1).compress(records)
+
+
+_MSG_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log time, publish time
+_MSG_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, record length, channel, entries' byte length
+
+
+class _ChunkedMcap:
+    """A chunked, indexed MCAP file written for a 2 ms loop.
+
+    mcap's own ``Writer`` builds a record object and writes each field to a BytesIO
+    per ``add_message`` (see the module docstring for why that is not used); here a
+    message is one struct pack and two appends to the chunk buffer. Everything else (header, schemas,
+    chunks, indexes, summary, footer) is serialised by the ``mcap.records``
+    classes, so the file layout is the library's. Schemas and channels are
+    written as top-level records at the start (allowed by the MCAP spec, and
+    repeated in the summary) so that a file cut short in its first chunk still
+    names its topics.
+    """
+
+    def __init__(
+        self, path: Path, chunk_size: int, profile: str, library: str, overwrite: bool = False
+    ) -> None:
+        from mcap.data_stream import RecordBuilder
+        from mcap.records import Header
+
+        self._rb = RecordBuilder()
+        self._out = _UnbufferedFile(path, overwrite)
+        self.chunk_size = int(chunk_size)
+        self._schemas: list = []
+        self._channels: list = []
+        self._chunk_indexes: list = []
+        self._attachment_indexes: list = []
+        self._metadata_indexes: list = []
+        self._counts: dict[int, int] = {}
+        self._t0: int | None = None
+        self._t1 = 0
+        self.chunk_count = 0
+        #: The chunk being filled, and per channel its index entries (ts, offset, ts, offset, ...).
+        self.chunk = bytearray()
+        self.index: dict[int, list[int]] = {}
+        self._out.write(MCAP_MAGIC)
+        self._emit(Header(profile=profile, library=library))
+        # Warm the compressor once, before any loop runs, so that the first chunk
+        # flush (inside a tick) finds it loaded and set up (mcap.records, which that
+        # flush also needs, is loaded by the Header import above).
+        _compress(bytes(range(256)) * 64)
+
+    def _emit(self, record: Any) -> tuple[int, int]:
+        """Write one top-level record now; returns (offset, length)."""
+        record.write(self._rb)
+        data = self._rb.end()
+        offset = self._out.tell()
+        self._out.write(data)
+        return offset, len(data)
+
+    def schema(self, name: str, encoding: str, data: bytes) -> int:
+        from mcap.records import Schema
+
+        rec = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=data)
+        self._schemas.append(rec)
+        self._emit(rec)
+        return rec.id
+
+    def channel(self, topic: str, encoding: str, schema_id: int, metadata: dict[str, str]) -> int:
+        from mcap.records import Channel
+
+        rec = Channel(
+            id=len(self._channels) + 1,
+            topic=topic,
+            message_encoding=encoding,
+            schema_id=schema_id,
+            metadata=metadata,
+        )
+        self._channels.append(rec)
+        self.index[rec.id] = []
+        self._counts[rec.id] = 0
+        self._emit(rec)
+        return rec.id
+
+    def metadata(self, name: str, values: dict[str, str]) -> None:
+        from mcap.records import Metadata, MetadataIndex
+
+        offset, length = self._emit(Metadata(name=name, metadata=values))
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
+
+    def attachment(self, log_time: int, create_time: int, name: str, media_type: str, data: bytes) -> None:
+        from mcap.records import Attachment, AttachmentIndex
+
+        offset, length = self._emit(
+            Attachment(
+                create_time=create_time, log_time=log_time, name=name, media_type=media_type, data=data
+            )
+        )
+        self._attachment_indexes.append(
+            AttachmentIndex(
+                offset=offset,
+                length=length,
+                log_time=log_time,
+                create_time=create_time,
+                data_size=len(data),
+                name=name,
+                media_type=media_type,
+            )
+        )
+
+    def add(self, channel_id: int, log_time: int, sequence: int, data: bytes) -> None:
+        """Append one message (the loop inlines this; kept for other callers)."""
+        chunk = self.chunk
+        self.index[channel_id] += (log_time, len(chunk))
+        chunk += _MSG_HEAD.pack(0x05, 22 + len(data), channel_id, sequence, log_time, log_time)
+        chunk += data
+        if len(chunk) >= self.chunk_size:
+            self.finish_chunk()
+
+    def finish_chunk(self) -> None:
+        """Compress and write the chunk being filled, then its message indexes."""
+        from mcap.records import Chunk, ChunkIndex
+
+        records = bytes(self.chunk)
+        if not records:
+            return
+        t0 = t1 = None
+        for entries in self.index.values():
+            if entries:
+                ts = entries[0::2]
+                lo, hi = min(ts), max(ts)
+                t0 = lo if t0 is None else min(t0, lo)
+                t1 = hi if t1 is None else max(t1, hi)
+        if t0 is None or t1 is None:  # records without index entries: never written by add()/write()
+            raise RuntimeError("log chunk holds records but no message index entries")
+        compressed = _compress(records)
+        start, length = self._emit(
+            Chunk(
+                compression=CHUNK_COMPRESSION,
+                data=compressed,
+                message_start_time=t0,
+                message_end_time=t1,
+                uncompressed_crc=zlib.crc32(records),
+                uncompressed_size=len(records),
+            )
+        )
+        offsets: dict[int, int] = {}
+        parts = []
+        counted: list[tuple[int, int]] = []
+        pos = self._out.tell()
+        for cid, entries in self.index.items():
+            if not entries:
+                continue
+            body = np.asarray(entries, dtype="<u8").tobytes()
+            offsets[cid] = pos
+            part = _MSG_INDEX_HEAD.pack(0x07, 6 + len(body), cid, len(body)) + body
+            parts.append(part)
+            pos += len(part)
+            counted.append((cid, len(entries) // 2))
+        # The chunk is on disk: forget it (in place, the writer holds references to
+        # these lists), then write its indexes, which only help seeking.
+        for cid, count in counted:
+            self._counts[cid] += count
+            self.index[cid].clear()
+        self.chunk.clear()
+        index_bytes = b"".join(parts)
+        self._out.write(index_bytes)
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=t0,
+                message_end_time=t1,
+                chunk_start_offset=start,
+                chunk_length=length,
+                message_index_offsets=offsets,
+                message_index_length=len(index_bytes),
+                compression=CHUNK_COMPRESSION,
+                compressed_size=len(compressed),
+                uncompressed_size=len(records),
+            )
+        )
+        self._t0 = t0 if self._t0 is None else min(self._t0, t0)
+        self._t1 = max(self._t1, t1)
+        self.chunk_count += 1
+
+    def close(self) -> None:
+        """Last chunk, data end, summary (schemas, channels, statistics, indexes), footer."""
+        from mcap.data_stream import RecordBuilder
+        from mcap.opcode import Opcode
+        from mcap.records import DataEnd, Footer, Statistics, SummaryOffset
+
+        try:
+            self.finish_chunk()
+            self._emit(DataEnd(data_section_crc=0))
+            summary_start = self._out.tell()
+            sb = RecordBuilder()
+            offsets = []
+            groups = (
+                (Opcode.SCHEMA, self._schemas),
+                (Opcode.CHANNEL, self._channels),
+                (
+                    Opcode.STATISTICS,
+                    [
+                        Statistics(
+                            message_count=sum(self._counts.values()),
+                            schema_count=len(self._schemas),
+                            channel_count=len(self._channels),
+                            attachment_count=len(self._attachment_indexes),
+                            metadata_count=len(self._metadata_indexes),
+                            chunk_count=self.chunk_count,
+                            message_start_time=self._t0 or 0,
+                            message_end_time=self._t1,
+                            channel_message_counts=dict(self._counts),
+                        )
+                    ],
+                ),
+                (Opcode.CHUNK_INDEX, self._chunk_indexes),
+                (Opcode.ATTACHMENT_INDEX, self._attachment_indexes),
+                (Opcode.METADATA_INDEX, self._metadata_indexes),
+            )
+            for opcode, records in groups:
+                begin = sb.count
+                for rec in records:
+                    rec.write(sb)
+                offsets.append(
+                    SummaryOffset(
+                        group_opcode=opcode, group_start=summary_start + begin, group_length=sb.count - begin
+                    )
+                )
+            summary_offset_start = summary_start + sb.count
+            for rec in offsets:
+                rec.write(sb)
+            summary = sb.end()
+            # The footer's CRC covers the summary and the footer's own fields before the CRC.
+            crc = zlib.crc32(summary)
+            footer_head = struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, summary_offset_start)
+            crc = zlib.crc32(footer_head, crc)
+            self._out.write(summary)
+            self._emit(
+                Footer(
+                    summary_start=summary_start, summary_offset_start=summary_offset_start, summary_crc=crc
+                )
+            )
+            self._out.write(MCAP_MAGIC)
+        finally:
+            self._out.close()
+
+
+class LogWriter:
+    """Writes one run to an MCAP file (format: :mod:`ffotsmc_cli.logs.schema`; loss on a crash:
+    this module's docstring). ``overwrite=False`` refuses an existing file."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        n_joints: int,
+        with_ee: bool,
+        metadata: dict[str, str],
+        config_text: str,
+        start_time_ns: int,
+        chunk_size: int = 256 * 1024,
+        overwrite: bool = False,
+    ) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        n = self.n = int(n_joints)
+        self.with_ee = with_ee
+        self.schema_text = tick_schema(n, with_ee)
+        self.dtype = schema_dtype(self.schema_text)
+        self._start_ns = int(start_time_ns)
+        meta = {k: str(v) for k, v in metadata.items()}
+        # What the reader needs to rebuild the tick layout if the process dies before
+        # its first chunk reaches the file.
+        meta.setdefault("n_joints", str(n))
+        meta["with_ee"] = "true" if with_ee else "false"
+        self.joint_state_names = joint_state_names(meta, n)
+        meta["joint_state_names"] = json.dumps(self.joint_state_names)
+        self._mcap = m = _ChunkedMcap(self.path, chunk_size, "ros2", LIBRARY, overwrite)
+        # Run metadata and config first: a file cut anywhere later still says what it was.
+        m.metadata(META_RUN, meta)
+        m.attachment(
+            start_time_ns, start_time_ns, CONFIG_ATTACHMENT, "application/toml", config_text.encode()
+        )
+        sid = m.schema(TICK_SCHEMA, "ros2msg", self.schema_text.encode())
+        self._cid = m.channel(TICK_TOPIC, "cdr", sid, {"n_joints": str(n)})
+        js_sid = m.schema(JOINT_STATE_SCHEMA, "ros2msg", JOINT_STATE_MSGDEF.encode())
+        self._js_cid = m.channel(JOINT_STATE_TOPIC, "cdr", js_sid, {})
+        self._js = JointStateEncoder(self.joint_state_names)
+        self.samples = 0
+        self._next_k = 0  # one past the last sample index written, for the end record
+        self._closed = False
+        # Both messages of a tick have a fixed size, so their record headers (which hold
+        # the length) and every constant byte are packed by two Structs per tick:
+        # [message header, CDR header, k, t] ... [timing, overrun, message header, CDR
+        # header, stamp]; the joint block and the JointState's names sit in between.
+        self._jbytes = 8 * n * len(JOINT_SIGNALS)
+        tick_len = 4 + self.dtype.itemsize
+        self._tick_record = 31 + tick_len  # 9 (opcode, length) + 22 (channel, seq, times) + payload
+        self._pre = struct.Struct("<BQHIQQ4sQd")
+        self._pre_const = (0x05, 22 + tick_len, self._cid)
+        self._mid = struct.Struct("<dddBBQHIQQ4siI")
+        self._mid_const = (0x05, 22 + self._js.size, self._js_cid)
+        self._no_ee = np.full(3, math.nan).tobytes()
+        # Where x, xdot and tau (rows 0, 1 and 8 of JOINT_SIGNALS) sit in the joint block.
+        self._rows = ((0, 8 * n), (8 * n, 16 * n), (64 * n, 72 * n))
+        self._idx_tick = m.index[self._cid]
+        self._idx_js = m.index[self._js_cid]
+
+    def _joint_bytes(self, joints: Sequence[Any]) -> bytes:
+        """The joint block for arrays that are not n float64 each (slow, converting path)."""
+        arr = np.concatenate([np.asarray(a, dtype=np.float64).reshape(-1) for a in joints])
+        if arr.size != len(JOINT_SIGNALS) * self.n:
+            raise ValueError(
+                f"expected {len(JOINT_SIGNALS)} arrays of {self.n} values, got {arr.size} values"
+            )
+        return arr.tobytes()
+
+    def _ee_bytes(self, ee: Any) -> bytes:
+        if ee is None:
+            return self._no_ee
+        raw = ee.tobytes() if isinstance(ee, np.ndarray) and ee.dtype == np.float64 else b""
+        return raw if len(raw) == 24 else np.asarray(ee, dtype=np.float64).reshape(3).tobytes()
+
+    def write(
+        self,
+        k: int,
+        t: float,
+        joints: Sequence[NDArray[np.float64]],
+        ee: NDArray[np.float64] | None,
+        ee_d: NDArray[np.float64] | None,
+        period_s: float,
+        compute_s: float,
+        feedback_age_s: float,
+        overrun: bool,
+        log_time_ns: int | None = None,
+    ) -> None:
+        """Append one tick (both topics). ``joints`` are the JOINT_SIGNALS arrays, in order."""
+        # Fast path: n float64 per array, so the bytes can be joined without a numpy copy.
+        try:
+            jb = b"".join([a.tobytes() for a in joints])
+        except AttributeError:
+            jb = b""
+        if len(jb) != self._jbytes:
+            jb = self._joint_bytes(joints)
+        ts = self._start_ns + round(t * 1e9) if log_time_ns is None else int(log_time_ns)
+        seq = k & 0xFFFFFFFF
+        sec, nsec = divmod(ts, 1_000_000_000)
+        op, tick_len, cid = self._pre_const
+        op2, js_len, js_cid = self._mid_const
+        if self.with_ee:
+            eeb, eedb = self._ee_bytes(ee), self._ee_bytes(ee_d)
+        else:
+            eeb = eedb = b""
+        (a0, a1), (b0, b1), (c0, c1) = self._rows
+        js = self._js
+        m = self._mcap
+        chunk = m.chunk
+        off = len(chunk)
+        self._idx_tick += (ts, off)
+        self._idx_js += (ts, off + self._tick_record)
+        # Two MCAP message records: ControlTick, then JointState (position x, velocity
+        # xdot, effort tau), appended to the chunk in one piece.
+        chunk += b"".join(
+            (
+                self._pre.pack(op, tick_len, cid, seq, ts, ts, CDR_LE_HEADER, k, t),
+                jb,
+                eeb,
+                eedb,
+                self._mid.pack(
+                    period_s,
+                    compute_s,
+                    feedback_age_s,
+                    1 if overrun else 0,
+                    op2,
+                    js_len,
+                    js_cid,
+                    seq,
+                    ts,
+                    ts,
+                    CDR_LE_HEADER,
+                    sec,
+                    nsec,
+                ),
+                js.prefix,
+                jb[a0:a1],
+                js.between,
+                jb[b0:b1],
+                js.between,
+                jb[c0:c1],
+            )
+        )
+        self.samples += 1
+        self._next_k = k + 1
+        if len(chunk) >= m.chunk_size:
+            m.finish_chunk()
+
+    def finish(self, status: str, reason: str = "", extra: dict[str, Any] | None = None) -> None:
+        """Write how the run ended and close the file (idempotent)."""
+        if self._closed:
+            return
+        if status not in END_STATUSES:
+            raise ValueError(f"unknown end status {status!r}")
+        end = {"status": status, "reason": reason, "samples": str(self.samples), "next_k": str(self._next_k)}
+        for key, value in (extra or {}).items():
+            end[key] = value if isinstance(value, str) else json.dumps(value)
+        try:
+            # The tick data first: if closing fails half-way, the samples are on disk.
+            self._mcap.finish_chunk()
+            self._mcap.metadata(META_END, end)
+        finally:
+            self._closed = True
+            self._mcap.close()
