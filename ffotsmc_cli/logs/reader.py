@@ -212,11 +212,23 @@ class _BadChunk(_Damaged):
     """A chunk whose framing is sound but whose content fails its checks (CRC, size)."""
 
 
+class _ExactBytes(io.BytesIO):
+    """A record body that refuses short reads: the library's ``ReadDataStream`` returns
+    whatever a read gives, so a length field pointing past the record would otherwise
+    decode as the bytes that happen to be there."""
+
+    def read(self, n: int | None = -1) -> bytes:
+        data = super().read(n)
+        if n is not None and n >= 0 and len(data) != n:
+            raise EOFError(f"field of {n} bytes runs past its record")
+        return data
+
+
 def _decode(cls: Any, body: bytes) -> Any:
     """One record body through the mcap library's decoder, which must consume it exactly."""
     from mcap.data_stream import ReadDataStream
 
-    stream = ReadDataStream(io.BytesIO(body))
+    stream = ReadDataStream(_ExactBytes(body))
     try:
         rec = cls.read(stream)
     except Exception as exc:  # noqa: BLE001 - struct.error, EndOfFile, UnicodeDecodeError ...
@@ -290,7 +302,7 @@ def _parse(op: int, body: bytes) -> Any:
             raise _Damaged("message record too short")
         from mcap.data_stream import ReadDataStream
 
-        return Message.read(ReadDataStream(io.BytesIO(body)), len(body))
+        return Message.read(ReadDataStream(_ExactBytes(body)), len(body))
     if op == _OP_ATTACHMENT:
         rec = _decode(Attachment, body)
         crc = _U32.unpack_from(body, len(body) - 4)[0]

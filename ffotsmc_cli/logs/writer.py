@@ -86,7 +86,7 @@ class _UnbufferedFile:
     The file is created exclusively (``O_EXCL``) unless ``overwrite``: an existing
     log is never replaced by accident, and the error comes before any byte is
     written. A write that fails (``ENOSPC``, ``EFBIG`` past ``RLIMIT_FSIZE``) or
-    writes nothing raises an :class:`OSError` naming the file, and every later
+    writes short twice raises an :class:`OSError` naming the file, and every later
     write raises it again: nothing is appended after a hole, so the file ends on
     the last complete record (or inside the one that failed, which the reader
     reports as a truncation).
@@ -109,15 +109,18 @@ class _UnbufferedFile:
             raise OSError(self._error.errno, self._error.strerror, self._error.filename)
         view = memoryview(data).cast("B")
         total = len(view)
+        short = False
         while view:
             try:
                 n = os.write(self._fd, view)
             except OSError as exc:
                 raise self._fail(exc.errno or errno.EIO, exc.strerror or str(exc)) from None
-            if n <= 0:
-                raise self._fail(errno.ENOSPC, "write wrote nothing (disk full?)")
-            # A short count is legal (a signal, a file about to hit its size limit):
-            # the loop writes the rest, and the next os.write reports the real error.
+            if n < len(view) and (short or n <= 0):
+                # A regular file writes short only when it is out of room (a full disk,
+                # RLIMIT_FSIZE): the remainder is tried once, whose error is the real one;
+                # a second short count is reported as a full disk.
+                raise self._fail(errno.ENOSPC, f"short write ({n} of {len(view)} bytes): disk full?")
+            short = n < len(view)
             view = view[n:]
             self._pos += n
         return total
@@ -183,8 +186,12 @@ class _ChunkedMcap:
         #: The chunk being filled, and per channel its index entries (ts, offset, ts, offset, ...).
         self.chunk = bytearray()
         self.index: dict[int, list[int]] = {}
-        self._out.write(MCAP_MAGIC)
-        self._emit(Header(profile=profile, library=library))
+        try:
+            self._out.write(MCAP_MAGIC)
+            self._emit(Header(profile=profile, library=library))
+        except BaseException:
+            self._out.close()
+            raise
         # Warm the compressor once, before any loop runs, so that the first chunk
         # flush (inside a tick) finds it loaded and set up (mcap.records, which that
         # flush also needs, is loaded by the Header import above).
@@ -416,15 +423,19 @@ class LogWriter:
         self.joint_state_names = joint_state_names(meta, n)
         meta["joint_state_names"] = json.dumps(self.joint_state_names)
         self._mcap = m = _ChunkedMcap(self.path, chunk_size, "ros2", LIBRARY, overwrite)
-        # Run metadata and config first: a file cut anywhere later still says what it was.
-        m.metadata(META_RUN, meta)
-        m.attachment(
-            start_time_ns, start_time_ns, CONFIG_ATTACHMENT, "application/toml", config_text.encode()
-        )
-        sid = m.schema(TICK_SCHEMA, "ros2msg", self.schema_text.encode())
-        self._cid = m.channel(TICK_TOPIC, "cdr", sid, {"n_joints": str(n)})
-        js_sid = m.schema(JOINT_STATE_SCHEMA, "ros2msg", JOINT_STATE_MSGDEF.encode())
-        self._js_cid = m.channel(JOINT_STATE_TOPIC, "cdr", js_sid, {})
+        try:
+            # Run metadata and config first: a file cut anywhere later still says what it was.
+            m.metadata(META_RUN, meta)
+            m.attachment(
+                start_time_ns, start_time_ns, CONFIG_ATTACHMENT, "application/toml", config_text.encode()
+            )
+            sid = m.schema(TICK_SCHEMA, "ros2msg", self.schema_text.encode())
+            self._cid = m.channel(TICK_TOPIC, "cdr", sid, {"n_joints": str(n)})
+            js_sid = m.schema(JOINT_STATE_SCHEMA, "ros2msg", JOINT_STATE_MSGDEF.encode())
+            self._js_cid = m.channel(JOINT_STATE_TOPIC, "cdr", js_sid, {})
+        except BaseException:
+            m._out.close()  # the descriptor, not the file: what is written stays
+            raise
         self._js = JointStateEncoder(self.joint_state_names)
         self.samples = 0
         self._next_k = 0  # one past the last sample index written, for the end record
