@@ -41,13 +41,16 @@ The record bodies are decoded by the library's record classes
   size, so a crafted chunk could expand far beyond its declared size. Here the
   output is capped at the declared ``uncompressed_size`` (itself at most
   :data:`MAX_CHUNK_BYTES`) before the CRC is checked.
-  Shown by ``test_log_badinput.py`` (the ``chunk_bomb`` case).
+  Shown by ``test_log_badinput.py::test_a_decompression_bomb_is_not_expanded``.
 * On a bad CRC the library raises ``CRCValidationError`` (a ``ValueError``);
   EOF inside a record is ``mcap.exceptions.EndOfFile`` only when a read returns
   nothing (a short read returns short bytes and fails later in ``struct``).
   Neither is the reader's answer, so both are mapped here: the record's bounds
-  are checked before it is decoded, and a decoder that does not consume its
-  record exactly is damage.
+  are checked before it is decoded, a field may not run past its record
+  (:class:`_ExactBytes`), and a decoder that does not consume its record exactly
+  is damage. Shown by ``test_log_damage.py::test_a_damaged_chunk_costs_only_its_own_ticks``
+  (the ``length-low-*`` and ``data-length`` cases: without the check, a chunk one
+  byte short decodes from the bytes after it).
 """
 
 from __future__ import annotations
