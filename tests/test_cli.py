@@ -312,3 +312,21 @@ def test_a_crash_in_the_loop_is_logged_as_crashed_and_never_ranked(tmp_path, fig
     table = table_from_logs([str(out)])
     assert math.isnan(table.values["FFOTSMCSPO"]["joint1"])
     assert any("crashed" in n for n in table.notes)
+
+
+def test_run_never_overwrites_a_log_without_force(tmp_path, fig3_text):
+    """--log on an existing file (a log, or the config itself) is refused with one line,
+    exit 2, and the file is untouched; --force replaces it."""
+    cfg = write_config(tmp_path, fig3_text.replace("duration_s = 5.0", "duration_s = 0.2"))
+    log = tmp_path / "run.mcap"
+    cli("run", str(cfg), "--log", str(log), "-q", check_rc=0)
+    before = log.read_bytes()
+    for target in (log, cfg):
+        text = target.read_bytes()
+        proc = cli("run", str(cfg), "--log", str(target), "-q")
+        assert proc.returncode == 2 and "exists; give --force" in proc.stderr
+        assert len(proc.stderr.strip().splitlines()) == 1
+        assert target.read_bytes() == text
+    assert log.read_bytes() == before
+    cli("run", str(cfg), "--log", str(log), "-q", "--force", check_rc=0)
+    assert read_log(log).status == "completed"

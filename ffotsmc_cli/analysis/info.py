@@ -73,11 +73,15 @@ def how_it_ended(log: RunLog) -> dict[str, Any]:
         )
     elif log.truncated:
         reason = (reason + "; " if reason else "") + f"file not closed completely ({log.truncation})"
+    if log.damaged:
+        reason = (reason + "; " if reason else "") + f"DAMAGED: {log.damage}"
     return {
         "status": status,
         "text": STATUS_TEXT.get(status, status),
         "reason": reason,
         "truncated": log.truncated,
+        "damaged": log.damaged,
+        "missing_ticks": [list(r) for r in log.missing],
     }
 
 

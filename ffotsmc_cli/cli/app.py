@@ -65,6 +65,7 @@ def run(
         False, "--dry-run", help="Hardware only: read feedback and compute, never send commands."
     ),
     gui: bool = typer.Option(False, "--gui", help="PyBullet only: open the GUI (needs a display)."),
+    force: bool = typer.Option(False, "--force", help="Replace the --log file if it exists."),
 ) -> None:
     """Run one experiment and record every tick to an MCAP file."""
     from ffotsmc_cli.config import ConfigError
@@ -91,9 +92,12 @@ def run(
             dry_run=dry_run,
             progress=None if not quiet else False,
             config_label=str(path),
+            overwrite=force,
         )
     except ConfigError as exc:
         raise _fail(_with_path(path, exc)) from None
+    except FileExistsError as exc:
+        raise _fail(f"--log: {exc.filename} exists; give --force to replace it") from None
     except OSError as exc:
         raise _fail(f"cannot write log: {exc}", EXIT_RUN_FAILED) from None
     _print_summary(res)

@@ -24,6 +24,7 @@ def run_experiment(
     config_label: str = "",
     dry_run: bool = False,
     controller: Any = None,
+    overwrite: bool = False,
 ) -> RunResult:
     """Run one experiment on its plant, logging every tick; the loop follows the plant's clock.
 
@@ -49,6 +50,7 @@ def run_experiment(
         config_label=config_label,
         controller=controller,
         extra_metadata=extra,
+        overwrite=overwrite,
     )
     if wall:
         from ffotsmc_cli.run.realtime import run_realtime

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import ffotsmc_cli.config as C
 from ffotsmc_cli.control.controller import canonical_variant
+from ffotsmc_cli.plants.base import plant_class
 from ffotsmc_cli.run import run_experiment
 from ffotsmc_cli.run.setup import RunResult, StopFlag, utc_stamp
 
@@ -45,6 +46,8 @@ def run_variants(
         i += 1
     tasks = [(exp, config_text, v, folder / f"{v}.mcap", config_label) for v in variants]
     jobs = max(1, jobs or min(len(tasks), os.cpu_count() or 1))
+    if plant_class(exp.plant.type).clock == "wall":
+        jobs = 1  # one arm: its runs one after the other, never two on the bus at once
     results: list[RunResult] = []
     if jobs <= 1 or len(tasks) == 1:
         for task in tasks:

@@ -339,9 +339,12 @@ def prepare(
     config_label: str = "",
     controller: SlidingModeController | None = None,
     extra_metadata: dict[str, str] | None = None,
+    overwrite: bool = False,
 ) -> Session:
     """Everything a loop needs for one run (module docstring). The plant is connected;
-    on any failure here it is closed again and nothing is left open."""
+    on any failure here it is closed again and nothing is left open. An existing
+    log file is never replaced unless ``overwrite`` (FileExistsError, before the
+    plant is built)."""
     from ffotsmc_cli.run.safety import check_reference
 
     variant = canonical_variant(variant or exp.controller.variant)
@@ -353,13 +356,15 @@ def prepare(
     ref_x, ref_v, ref_a = sample_reference(traj, planned, h)
     if cls.clock == "wall":  # the arm's limits, before its bus is even opened
         check_reference(exp.plant, ref_x, ref_v, h)
+    path = Path(log_path) if log_path else default_log_path(exp)
+    if not overwrite and (path.exists() or path.is_symlink()):
+        raise FileExistsError(17, "log file exists (use --force to replace it)", str(path))
     plant = make_plant(exp.plant, h)
     try:
         plant.connect()
         ref_ee = plant.forward_kinematics(ref_x) if KINEMATICS in plant.capabilities else None
         meta = run_metadata(exp, variant, plant, planned, config_label)
         meta.update(extra_metadata or {})
-        path = Path(log_path) if log_path else default_log_path(exp)
         writer = LogWriter(
             path,
             n_joints=plant.n_joints,
@@ -368,6 +373,7 @@ def prepare(
             config_text=config_text,
             start_time_ns=time.time_ns(),
             chunk_size=exp.log.chunk_size_bytes,
+            overwrite=overwrite,
         )
     except BaseException:
         plant.close()
