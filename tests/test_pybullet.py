@@ -417,3 +417,20 @@ def test_compare_of_the_sim_config_adds_cartesian_rows_and_plots(tmp_path):
     assert png.stat().st_size > 20_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     bad = CliRunner().invoke(app, ["compare", str(tmp_path / "a.mcap"), "--plot", str(png)])
     assert bad.exit_code == 2 and bad.stderr.count("\n") == 1
+
+
+def test_the_log_holds_what_the_controller_saw_at_each_tick(tmp_path):
+    """A plant's sensor buffers move on when it applies a torque; the loop logs copies.
+    Each logged tick then satisfies eq. (5), e = x - x_d, exactly, and the Cartesian MAE
+    of the end record (eq. (37)) is the mean |ee - ee_d| of the logged end effector."""
+    from ffotsmc_cli.config import load_experiment
+    from ffotsmc_cli.logs import read_log
+    from ffotsmc_cli.run import run_experiment
+
+    exp, text = load_experiment(ROOT / "configs" / "sim-iiwa" / "assembly.toml")
+    exp = exp.model_copy(update={"run": exp.run.model_copy(update={"duration_s": 0.5})})
+    res = run_experiment(exp, text, log_path=tmp_path / "iiwa.mcap", progress=False)
+    d = read_log(tmp_path / "iiwa.mcap").data
+    assert res.status == "completed" and np.array_equal(d["x"] - d["x_d"], d["e"])
+    ee_mae_mm = np.abs(d["ee"] - d["ee_d"]).mean(axis=0) * 1e3
+    assert np.allclose(ee_mae_mm, [res.mae["x"], res.mae["y"], res.mae["z"]], rtol=1e-12)

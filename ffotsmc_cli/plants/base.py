@@ -98,7 +98,9 @@ class Plant(abc.ABC):
 
     @abc.abstractmethod
     def measure(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Measured joint positions and velocities now (rad or m, rad/s or m/s)."""
+        """Measured joint positions and velocities now (rad or m, rad/s or m/s).
+
+        The arrays may be the plant's own buffers, valid until the next :meth:`apply`."""
 
     @abc.abstractmethod
     def apply(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:

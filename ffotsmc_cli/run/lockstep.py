@@ -74,11 +74,12 @@ def run_lockstep(session: Session, *, progress: bool | None = None) -> RunResult
                 if stop.requested:
                     status, reason = "interrupted", f"{stop.requested} after {k} samples"
                     break
+                # Copies: a plant's sensor buffers move on when it applies the torque.
                 x, xdot = measure()
+                x, xdot = x.copy(), xdot.copy()
                 c0 = perf()
                 d = step(x, xdot, ref_x[k], ref_a[k])
                 compute = perf() - c0
-                # A copy: the plant's buffer moves on when it applies the torque.
                 ee = end_effector().copy() if has_ee else None
                 if not isfinite(float(x.sum() + xdot.sum() + d.tau.sum())):
                     log(k, x, xdot, d, d.tau, ee, h, compute)
