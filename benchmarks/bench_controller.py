@@ -67,7 +67,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         best = None
         for _ in range(3):
-            res = run_experiment(exp, text, log_path=Path(d) / "siso.mcap", progress=False)
+            res = run_experiment(exp, text, log_path=Path(d) / "siso.mcap", progress=False, overwrite=True)
             best = res if best is None or res.wall_s < best.wall_s else best
     print(
         f"SISO experiment (paper-fig3, {best.samples} samples, complete logging): "

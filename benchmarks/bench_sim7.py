@@ -43,7 +43,9 @@ def best_rtf(exp: Experiment, text: str, variant: str, repeats: int, tmp: Path) 
     wall = 0.0
     for i in range(repeats):
         gc.collect()
-        res = run_experiment(exp, text, variant=variant, log_path=tmp / f"run{i}.mcap", progress=False)
+        res = run_experiment(
+            exp, text, variant=variant, log_path=tmp / f"run{i}.mcap", progress=False, overwrite=True
+        )
         status = f"{res.status}, {res.samples} samples"
         if res.real_time_factor > best:
             best, wall = res.real_time_factor, res.wall_s
