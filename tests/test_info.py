@@ -96,7 +96,14 @@ def test_info_of_a_real_run(tmp_path: Path) -> None:
 
     s = json.loads(runner.invoke(app, ["info", "--json", str(log)]).stdout)
     assert s["samples"] == 250 and s["planned_samples"] == 250 and s["variant"] == "FFOTSMCSPO"
-    assert s["end"] == {"status": "completed", "text": "completed", "reason": "", "truncated": False}
+    assert s["end"] == {
+        "status": "completed",
+        "text": "completed",
+        "reason": "",
+        "truncated": False,
+        "damaged": False,
+        "missing_ticks": [],
+    }
     assert s["topics"]["/ffotsmc/tick"]["messages"] == 250
     assert s["timing"]["period_ms"]["mean"] == 2.0 and s["timing"]["overruns"] == 0
 
