@@ -161,6 +161,10 @@ class WallClockPlant(Plant):
         """
 
     @abc.abstractmethod
+    def latest(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The newest feedback already received (x, xdot), without polling or waiting."""
+
+    @abc.abstractmethod
     def feedback_age(self, now_s: float) -> tuple[int, float]:
         """The joint with the oldest fresh feedback and its age (s, wall clock)."""
 

@@ -304,7 +304,9 @@ class _HardwareLoop:
             raise _Stop("safety_stop", f"startup: {exc}") from None
         if stop.requested:
             raise _Stop("interrupted", f"{stop.requested} before the first sample")
-        x, xdot = arm.measure()
+        # The set sync() just took; measure() would wait for (and consume) a
+        # synchronous drive's next answer, which belongs to the first tick.
+        x, xdot = arm.latest()
         if not math.isfinite(float(x.sum() + xdot.sum())):
             raise _Stop("safety_stop", self._which("startup: non-finite feedback", x, xdot))
         gap = np.abs(x - self.ref_x[0])

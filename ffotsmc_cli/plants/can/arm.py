@@ -181,6 +181,9 @@ class CanArm(WallClockPlant):
             raise PlantFault(f"{self.joint_names[fj]} drive reports FAULT")
         return synced
 
+    def latest(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        return self.x, self.xdot
+
     def feedback_age(self, now_s: float) -> tuple[int, float]:
         return self.stalest(now_s)
 
