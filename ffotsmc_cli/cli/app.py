@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 
 from ffotsmc_cli import __version__
-from ffotsmc_cli.cli.common import EXIT_BAD_INPUT, EXIT_RUN_FAILED
+from ffotsmc_cli.cli.common import EXIT_BAD_INPUT, EXIT_RUN_FAILED, SET_HELP
 from ffotsmc_cli.cli.common import fail as _fail
 from ffotsmc_cli.cli.common import load as _load
 from ffotsmc_cli.cli.common import with_path as _with_path
@@ -66,13 +66,14 @@ def run(
     ),
     gui: bool = typer.Option(False, "--gui", help="PyBullet only: open the GUI (needs a display)."),
     force: bool = typer.Option(False, "--force", help="Replace the --log file if it exists."),
+    sets: list[str] = typer.Option([], "--set", help=SET_HELP),
 ) -> None:
     """Run one experiment and record every tick to an MCAP file."""
     from ffotsmc_cli.config import ConfigError
     from ffotsmc_cli.control.controller import canonical_variant
     from ffotsmc_cli.run import run_experiment
 
-    path, exp, text = _load(config)
+    path, exp, text = _load(config, sets)
     if variant is not None:
         try:
             variant = canonical_variant(variant)
@@ -122,6 +123,7 @@ def compare(
     plot: Path | None = typer.Option(
         None, "--plot", help="Also draw the tracking errors over time to this PNG (Fig. 6 style)."
     ),
+    sets: list[str] = typer.Option([], "--set", help=SET_HELP + " Configs only."),
 ) -> None:
     """MAE table (eq. (37)) of several variants on one config, or of finished logs."""
     from ffotsmc_cli.analysis.mae import build_table, mae_for_table, render, table_from_logs
@@ -133,6 +135,8 @@ def compare(
     logs = [i for i in inputs if i.endswith(".mcap")]
     if logs and len(logs) != len(inputs):
         raise _fail("compare takes either one config or .mcap logs, not both")
+    if logs and sets:
+        raise _fail("--set: only for a config; a finished log cannot be changed")
     if logs:
         try:
             table = table_from_logs(logs)
@@ -144,7 +148,7 @@ def compare(
             raise _fail("compare takes one config (with --variants) or several .mcap logs")
         from ffotsmc_cli.run.compare import run_variants
 
-        path, exp, text = _load(inputs[0])
+        path, exp, text = _load(inputs[0], sets)
         names = _variants_arg(variants)
         try:
             results = run_variants(exp, text, names, log_dir=log_dir, jobs=jobs, config_label=str(path))
@@ -194,10 +198,19 @@ def _emit(text: str, out: Path | None) -> None:
 
 
 @app.command()
-def validate(configs: list[str] = typer.Argument(..., help="Experiment files or built-in names.")) -> None:
+def validate(
+    configs: list[str] = typer.Argument(..., help="Experiment files or built-in names."),
+    sets: list[str] = typer.Option([], "--set", help=SET_HELP + " Applied to every file."),
+) -> None:
     """Check experiment files; print one line per file, exit 2 if any is invalid."""
     from ffotsmc_cli.config import ConfigError, load_experiment
     from ffotsmc_cli.config.builtin import resolve_config
+    from ffotsmc_cli.config.overrides import parse_overrides
+
+    try:
+        overrides = parse_overrides(sets)
+    except ConfigError as exc:
+        raise _fail(str(exc)) from None
     from ffotsmc_cli.plants.base import plant_class
     from ffotsmc_cli.run.safety import check_reference
     from ffotsmc_cli.run.setup import make_controller, make_trajectory, planned_samples, sample_reference
@@ -206,7 +219,7 @@ def validate(configs: list[str] = typer.Argument(..., help="Experiment files or 
     for c in configs:
         path = resolve_config(c)
         try:
-            exp, _ = load_experiment(path)
+            exp, _ = load_experiment(path, overrides)
             traj = make_trajectory(exp)
             make_controller(exp)
             if plant_class(exp.plant.type).clock == "wall":  # the arm's limits, before it moves

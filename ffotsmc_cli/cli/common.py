@@ -20,17 +20,26 @@ def fail(message: str, code: int = EXIT_BAD_INPUT) -> typer.Exit:
     return typer.Exit(code)
 
 
-def load(config: str | None):  # noqa: ANN201 - (Path, Experiment, str)
-    """Resolve a path or built-in name and load it; a bad config exits 2 with one line."""
+def load(config: str | None, sets: list[str] | None = None):  # noqa: ANN201 - (Path, Experiment, str)
+    """Resolve a path or built-in name and load it with the ``--set`` overrides;
+    a bad config or override exits 2 with one line."""
     from ffotsmc_cli.config import ConfigError, load_experiment
     from ffotsmc_cli.config.builtin import resolve_config
+    from ffotsmc_cli.config.overrides import parse_overrides
 
     path = resolve_config(config)
     try:
-        exp, text = load_experiment(path)
+        exp, text = load_experiment(path, parse_overrides(sets or []))
     except ConfigError as exc:
         raise fail(str(exc)) from None
     return path, exp, text
+
+
+#: The ``--set`` option, shared by run, compare, validate (and sweep's base).
+SET_HELP = (
+    "Override a config key: KEY=VALUE in TOML syntax (controller.lambda1=5, "
+    "'controller.eta=[10,10]'), KEY*=FACTOR to scale; repeatable."
+)
 
 
 def with_path(path: Path, exc: Exception) -> str:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import tomllib
 from pathlib import Path
+from collections.abc import Sequence
 from typing import Annotated, Any, Literal
 
 from pydantic import (
@@ -92,6 +93,7 @@ class SisoPlantConfig(_Model):
 
 
 from ffotsmc_cli.config.can import CanPlantConfig  # noqa: E402
+from ffotsmc_cli.config.perturbation import PerturbationConfig  # noqa: E402
 from ffotsmc_cli.config.pybullet import PyBulletPlantConfig  # noqa: E402
 from ffotsmc_cli.config.trajectory import (  # noqa: E402, F401 - re-exported
     ConstantTrajectory,
@@ -223,6 +225,7 @@ class Experiment(_Model):
     trajectory: TrajectoryConfig = Field(default_factory=lambda: ConstantTrajectory(type="constant"))
     controller: ControllerConfig
     observer: ObserverConfig = Field(default_factory=ObserverConfig)
+    perturbation: PerturbationConfig = Field(default_factory=PerturbationConfig)
     log: LogConfig = Field(default_factory=LogConfig)
 
     @property
@@ -255,6 +258,8 @@ class Experiment(_Model):
             "controller": self.controller,
             "observer": self.observer,
             "trajectory": self.trajectory,
+            "perturbation": self.perturbation,
+            "perturbation.external_torque": self.perturbation.external_torque,
         }
         for sec_name, sec in sections.items():
             for fname, value in sec:
@@ -343,11 +348,8 @@ def parse_experiment(
         raise ConfigError(f"{source}: {format_validation_error(exc, data)}") from None
 
 
-def load_experiment(path: str | Path) -> tuple[Experiment, str]:
-    """Load and validate a TOML experiment; return it and the file's text.
-
-    Raises :class:`ConfigError` with a one-line message for any problem.
-    """
+def read_document(path: str | Path) -> tuple[dict[str, Any], str]:
+    """Read and parse a TOML file; return the document and its text (ConfigError, one line)."""
     p = Path(path)
     if not p.exists():
         raise ConfigError(f"{p}: config file not found")
@@ -358,8 +360,25 @@ def load_experiment(path: str | Path) -> tuple[Experiment, str]:
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{p}: cannot read config: {exc}") from None
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text), text
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+
+
+def load_experiment(path: str | Path, overrides: Sequence[Any] = ()) -> tuple[Experiment, str]:
+    """Load and validate a TOML experiment; return it and the file's text.
+
+    ``overrides`` (``config.overrides.Override``, from ``--set``) are applied to the
+    document before validation; the text returned is then the effective config
+    (what the log attaches). Raises :class:`ConfigError` with a one-line message
+    for any problem.
+    """
+    from ffotsmc_cli.config.overrides import apply_overrides, effective_text
+
+    p = Path(path)
+    data, text = read_document(p)
+    if overrides:
+        data = apply_overrides(data, overrides)
+        text = effective_text(data, overrides, str(p))
     exp = parse_experiment(data, str(p), p.resolve().parent)
     return exp, text

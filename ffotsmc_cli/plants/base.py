@@ -44,6 +44,9 @@ from numpy.typing import NDArray
 
 #: Capability: forward kinematics and the end-effector position are available.
 KINEMATICS = "kinematics"
+#: Capability: :meth:`Plant.set_external_torque` adds a torque the controller does
+#: not command (the ``[perturbation] external_torque``, ``plants/perturbed.py``).
+EXTERNAL_TORQUE = "external_torque"
 
 Clock = Literal["lockstep", "wall"]
 
@@ -130,6 +133,11 @@ class Plant(abc.ABC):
     def log_metadata(self) -> dict[str, str]:
         """Extra metadata for the run's log (e.g. the URDF, for the 3D replay)."""
         return {}
+
+    def set_external_torque(self, tau_ext: NDArray[np.float64]) -> None:
+        """Add ``tau_ext`` (N m, per joint) to the joints' dynamics from the next
+        :meth:`apply` on, outside every actuator limit (capability EXTERNAL_TORQUE)."""
+        raise NotImplementedError(f"{type(self).__name__} takes no external torque")
 
     def __enter__(self) -> Plant:
         self.connect()

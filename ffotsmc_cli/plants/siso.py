@@ -31,7 +31,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from ffotsmc_cli.plants.base import Plant
+from ffotsmc_cli.plants.base import EXTERNAL_TORQUE, Plant
 
 
 def sine(amplitude: float, frequency_rad_s: float, phase_rad: float = 0.0) -> Callable[[float], float]:
@@ -69,6 +69,8 @@ def _per_joint(v: float | Sequence[float], n: int) -> NDArray[np.float64]:
 class SisoPlant(Plant):
     """Eq. (36) on n independent joints (see the module docstring)."""
 
+    capabilities = frozenset({EXTERNAL_TORQUE})
+
     def __init__(
         self,
         m: float | Sequence[float],
@@ -97,6 +99,8 @@ class SisoPlant(Plant):
         self.m, self.c = m_, c_
         self.d = disturbance or none()
         self.bias = _per_joint(bias, n)
+        #: External torque (N m) held over the period: ``set_external_torque``.
+        self.external = np.zeros(n)
         self.substeps = int(substeps)
         self.x = _per_joint(x0, n)
         self.v = _per_joint(v0, n)
@@ -126,12 +130,15 @@ class SisoPlant(Plant):
     def measure(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         return self.x.copy(), self.v.copy()
 
+    def set_external_torque(self, tau_ext: NDArray[np.float64]) -> None:
+        self.external[:] = tau_ext
+
     def disturbance_now(self) -> float:
         return self.d(self.t)
 
     def apply(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
         if self.integrator == "exact":
-            f = (tau + self.bias) / self.m
+            f = (tau + self.bias + self.external) / self.m
             self.x = self.x + self._P * self.v + self._Q * f
             self.v = self._E * self.v + self._G * f
         else:
@@ -144,7 +151,7 @@ class SisoPlant(Plant):
 
     def _rk4(self, j: int, tau0: float) -> None:
         m, c, d = float(self.m[j]), float(self.c[j]), self.d
-        bias = float(self.bias[j])
+        bias = float(self.bias[j]) + float(self.external[j])
         dt = self.h / self.substeps
         x, v, t = float(self.x[j]), float(self.v[j]), self.t
 

@@ -36,6 +36,7 @@ from ffotsmc_cli.control.observer import SPOGains
 from ffotsmc_cli.control.trajectory import ConstantReference, SineReference, Trajectory
 from ffotsmc_cli.logs import LogWriter, git_revision
 from ffotsmc_cli.plants.base import KINEMATICS, Plant, make_plant, plant_class
+from ffotsmc_cli.plants.perturbed import perturbed
 
 # --- the parts of a run, from the config ---------------------------------------------
 
@@ -360,6 +361,11 @@ def prepare(
     if not overwrite and (path.exists() or path.is_symlink()):
         raise FileExistsError(17, "log file exists (use --force to replace it)", str(path))
     plant = make_plant(exp.plant, h)
+    try:
+        plant = perturbed(plant, exp.perturbation)
+    except BaseException:
+        plant.close()
+        raise
     try:
         plant.connect()
         ref_ee = plant.forward_kinematics(ref_x) if KINEMATICS in plant.capabilities else None

@@ -1,0 +1,152 @@
+"""``--set KEY=VALUE``: change one key of a config without editing the file.
+
+A key is a dotted path into the TOML document (``controller.lambda1``,
+``plant.disturbance.amplitude``), optionally ending in an index into a list
+(``controller.Mo[2]``). The value is written in TOML's own value syntax
+(``5``, ``1e-3``, ``[10, 10, 10]``, ``"TSMCSPO"``, ``true``); a bare word that is
+not a TOML value (``TSMCSPO``) is taken as a string, as a shell user would
+expect. ``KEY*=FACTOR`` multiplies the value the config has (every element of a
+list), which is how sweeps express "Mo error x0.5" or "friction +50 %".
+
+Overrides are applied to the parsed document before validation, so an
+overridden config is checked exactly like a file (an unknown key or a wrong
+value is the same one-line error). The effective document is written back as
+TOML (``tomli-w``) and attached to the log as ``config.toml``: a scalar the
+user wrote stays a scalar, a list stays a list.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import re
+import tomllib
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import tomli_w
+
+from ffotsmc_cli.config.types import ConfigError
+
+_KEY = re.compile(r"^[A-Za-z_][A-Za-z0-9_-]*(\.[A-Za-z_][A-Za-z0-9_-]*)*(\[\d+\])?$")
+_BARE_WORD = re.compile(r"^[A-Za-z_][A-Za-z0-9_.:/+-]*$")
+
+
+@dataclass(frozen=True)
+class Override:
+    """One ``--set``: ``key`` (dotted, maybe ending in ``[i]``), ``op`` "=" or "*=", ``value``."""
+
+    key: str
+    op: str
+    value: Any
+
+    def __str__(self) -> str:
+        return f"{self.key}{self.op}{_toml_value(self.value)}"
+
+    @property
+    def path(self) -> list[str]:
+        return self.key.split("[", 1)[0].split(".")
+
+    @property
+    def index(self) -> int | None:
+        m = re.search(r"\[(\d+)\]$", self.key)
+        return int(m.group(1)) if m else None
+
+
+def _toml_value(v: Any) -> str:
+    return tomli_w.dumps({"v": v}).split("=", 1)[1].strip().replace("\n", " ")
+
+
+def parse_value(text: str) -> Any:
+    """A TOML value, or a bare word as a string; ConfigError otherwise."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        if _BARE_WORD.match(text.strip()):
+            return text.strip()
+        raise ConfigError(f"not a TOML value: {text!r} (strings with spaces need quotes)") from None
+
+
+def parse_override(spec: str) -> Override:
+    """``KEY=VALUE`` or ``KEY*=FACTOR`` -> :class:`Override`; ConfigError with one line if malformed."""
+    if "=" not in spec:
+        raise ConfigError(f"--set {spec!r}: expected KEY=VALUE (e.g. controller.lambda1=5)")
+    key, value = spec.split("=", 1)
+    op = "="
+    if key.endswith("*"):
+        key, op = key[:-1], "*="
+    key = key.strip()
+    if not _KEY.match(key):
+        raise ConfigError(f"--set {spec!r}: {key!r} is not a dotted key (e.g. plant.disturbance.amplitude)")
+    try:
+        v = parse_value(value)
+    except ConfigError as exc:
+        raise ConfigError(f"--set {key}: {exc}") from None
+    if op == "*=" and not _is_number(v):
+        raise ConfigError(f"--set {key}*=: the factor must be a number, given {value!r}")
+    return Override(key, op, v)
+
+
+def parse_overrides(specs: Iterable[str]) -> list[Override]:
+    return [parse_override(s) for s in specs]
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _scale(value: Any, factor: float, key: str) -> Any:
+    if _is_number(value):
+        return value * factor
+    if isinstance(value, list) and value and all(_is_number(x) for x in value):
+        return [x * factor for x in value]
+    raise ConfigError(f"--set {key}*=: {key} holds {value!r}, not a number or a list of numbers")
+
+
+def apply_override(data: dict[str, Any], ov: Override) -> None:
+    """Apply one override to a parsed TOML document, in place."""
+    node: Any = data
+    *parents, leaf = ov.path
+    for i, part in enumerate(parents):
+        child = node.get(part)
+        if child is None:
+            if ov.op == "*=":
+                raise ConfigError(f"--set {ov.key}*=: {'.'.join(ov.path[: i + 1])} is not in the config")
+            child = node[part] = {}
+        elif not isinstance(child, dict):
+            raise ConfigError(f"--set {ov.key}: {'.'.join(ov.path[: i + 1])} is a value, not a table")
+        node = child
+    idx = ov.index
+    if idx is None:
+        if ov.op == "*=":
+            if leaf not in node:
+                raise ConfigError(f"--set {ov.key}*=: {ov.key} is not in the config (nothing to scale)")
+            node[leaf] = _scale(node[leaf], ov.value, ov.key)
+        else:
+            node[leaf] = ov.value
+        return
+    seq = node.get(leaf)
+    if not isinstance(seq, list):
+        raise ConfigError(
+            f"--set {ov.key}: {'.'.join(ov.path)} is {'missing' if seq is None else 'not a list'}; "
+            "set the whole list instead"
+        )
+    if idx >= len(seq):
+        raise ConfigError(f"--set {ov.key}: index {idx} is beyond the list's {len(seq)} elements")
+    seq[idx] = _scale(seq[idx], ov.value, ov.key) if ov.op == "*=" else ov.value
+
+
+def apply_overrides(data: dict[str, Any], overrides: Sequence[Override]) -> dict[str, Any]:
+    """A deep copy of ``data`` with every override applied in order."""
+    out = copy.deepcopy(data)
+    for ov in overrides:
+        apply_override(out, ov)
+    return out
+
+
+def effective_text(data: dict[str, Any], overrides: Sequence[Override], source: str) -> str:
+    """The TOML of an overridden document, headed by where it came from."""
+    head = [f"# Effective config: {source} with"]
+    head += [f"#   --set {ov}" for ov in overrides]
+    return "\n".join(head) + "\n" + tomli_w.dumps(data)
