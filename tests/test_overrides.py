@@ -44,7 +44,9 @@ def test_scale_index_and_nested_tables() -> None:
     data = {"controller": {"Mo": [2.0, 4.0], "k1": 3.0}}
     out = apply_overrides(
         data,
-        parse_overrides(["controller.Mo*=0.5", "controller.k1*=2", "controller.Mo[1]=7", "plant.disturbance.kind=none"]),
+        parse_overrides(
+            ["controller.Mo*=0.5", "controller.k1*=2", "controller.Mo[1]=7", "plant.disturbance.kind=none"]
+        ),
     )
     assert out == {"controller": {"Mo": [1.0, 7.0], "k1": 6.0}, "plant": {"disturbance": {"kind": "none"}}}
     assert data["controller"]["Mo"] == [2.0, 4.0]  # the input is not changed
@@ -74,13 +76,27 @@ def test_overridden_config_is_validated_like_the_file() -> None:
 
 def test_run_attaches_the_effective_config(tmp_path) -> None:  # noqa: ANN001
     log = tmp_path / "o.mcap"
-    cli("run", "siso/paper-fig3", "--set", "run.duration_s=0.1", "--set", "plant.v0=0.5", "--log", str(log), "-q", check_rc=0)
+    cli(
+        "run",
+        "siso/paper-fig3",
+        "--set",
+        "run.duration_s=0.1",
+        "--set",
+        "plant.v0=0.5",
+        "--log",
+        str(log),
+        "-q",
+        check_rc=0,
+    )
     doc = tomllib.loads(read_log(log).config_text)
     assert doc["run"]["duration_s"] == 0.1 and doc["plant"]["v0"] == 0.5
     assert read_log(log).samples == 50
 
 
 def test_bad_set_on_the_command_line_exits_2() -> None:
-    for args in (("validate", "siso/paper-fig3", "--set", "controller.lamda1=3"), ("run", "siso/paper-fig3", "--set", "nokey")):
+    for args in (
+        ("validate", "siso/paper-fig3", "--set", "controller.lamda1=3"),
+        ("run", "siso/paper-fig3", "--set", "nokey"),
+    ):
         r = cli(*args, check_rc=2)
         assert r.stderr.count("\n") == 1 and r.stderr.startswith("error: "), r.stderr

@@ -17,7 +17,9 @@ H = 0.002
 
 
 def _plant(**kw: float) -> SisoPlant:
-    return SisoPlant(m=kw.get("m", 6.7), c=kw.get("c", 2400.0), h=H, x0=kw.get("x0", 0.0), v0=kw.get("v0", 0.0))
+    return SisoPlant(
+        m=kw.get("m", 6.7), c=kw.get("c", 2400.0), h=H, x0=kw.get("x0", 0.0), v0=kw.get("v0", 0.0)
+    )
 
 
 def test_nothing_perturbed_is_the_plant_itself() -> None:
@@ -56,8 +58,8 @@ def test_step_torque_gives_the_first_order_velocity_response() -> None:
     cfg = PerturbationConfig.model_validate({"external_torque": {"kind": "step", "value": F}})
     pp = PerturbedPlant(_plant(m=m, c=c), cfg)
     pp.connect()
-    for k in range(1, 501):
-        x, v = pp.measure()
+    for _ in range(500):
+        pp.measure()
         tau = pp.apply(np.zeros(1))
         assert tau[0] == 0.0  # the applied torque is the actuator's alone
     t = 500 * H
@@ -93,7 +95,9 @@ def test_external_torque_needs_a_plant_that_takes_it() -> None:
         def apply(self, tau):  # noqa: ANN001, ANN202
             return tau
 
-    cfg = PerturbationConfig.model_validate({"external_torque": {"kind": "sine", "amplitude": 1, "frequency_hz": 1}})
+    cfg = PerturbationConfig.model_validate(
+        {"external_torque": {"kind": "sine", "amplitude": 1, "frequency_hz": 1}}
+    )
     with pytest.raises(ConfigError, match="takes no external torque"):
         PerturbedPlant(Rigid(), cfg)
 
@@ -115,7 +119,9 @@ def test_seeded_perturbed_runs_repeat_exactly(tmp_path) -> None:  # noqa: ANN001
     exp, text = load_experiment(resolve_config("siso/paper-fig3"), sets)
     a = run_experiment(exp, text, log_path=tmp_path / "a.mcap", progress=False)
     b = run_experiment(exp, text, log_path=tmp_path / "b.mcap", progress=False)
-    exp2, text2 = load_experiment(resolve_config("siso/paper-fig3"), [*sets, *parse_overrides(["perturbation.seed=12"])])
+    exp2, text2 = load_experiment(
+        resolve_config("siso/paper-fig3"), [*sets, *parse_overrides(["perturbation.seed=12"])]
+    )
     c = run_experiment(exp2, text2, log_path=tmp_path / "c.mcap", progress=False)
     assert a.status == b.status == c.status == "completed"
     assert a.mae == b.mae
