@@ -61,10 +61,25 @@ def _check_trajectory_file(path) -> None:  # noqa: ANN001
         assert urdf[j][0] - tol <= lo < hi <= urdf[j][1] + tol and vmax <= urdf[j][2], (path.name, j + 1)
 
 
+def _check_sweep_file(path) -> None:  # noqa: ANN001
+    """A shipped sweep: valid, its base valid at every point, and not an experiment."""
+    from ffotsmc_cli.config import ConfigError
+    from ffotsmc_cli.sweep.spec import check_sweep, load_sweep
+
+    sweep = load_sweep(path)
+    check_sweep(sweep)
+    assert sweep.n_points >= 10 and sweep.variants
+    with pytest.raises(ConfigError, match="is a sweep file"):
+        load_experiment(path)
+
+
 @pytest.mark.parametrize("path", FILES, ids=[p.relative_to(ROOT).as_posix() for p in FILES])
 def test_shipped_file_loads_validates_and_runs(path, tmp_path):
     if path.is_relative_to(ROOT / "trajectories"):
         _check_trajectory_file(path)
+        return
+    if path.is_relative_to(ROOT / "configs" / "sweeps"):
+        _check_sweep_file(path)
         return
     exp, text = load_experiment(path)
     traj = make_trajectory(exp)

@@ -45,6 +45,26 @@ def mae_deg_mm(
     return out
 
 
+def peak_deg_mm(
+    errors: NDArray[np.float64],
+    revolute: Sequence[bool],
+    ee_errors: NDArray[np.float64] | None = None,
+) -> dict[str, float]:
+    """The largest |e(k)| per row, in the units of :func:`mae_deg_mm` (NaN for no samples)."""
+    out: dict[str, float] = {}
+    n = errors.shape[1] if errors.ndim == 2 else 0
+    for j in range(n):
+        scale = math.degrees(1.0) if revolute[j] else 1000.0
+        col = errors[:, j]
+        out[f"joint{j + 1}"] = float(np.max(np.abs(col)) * scale) if col.size else math.nan
+    if ee_errors is not None:
+        for i, axis in enumerate(CARTESIAN_ROWS):
+            col = ee_errors[:, i]
+            col = col[np.isfinite(col)]
+            out[axis] = float(np.max(np.abs(col)) * 1000.0) if col.size else math.nan
+    return out
+
+
 @dataclass
 class MaeTable:
     """MAE per row (joint or axis) and column (variant or run)."""

@@ -241,18 +241,21 @@ def validate(
 
 @app.command()
 def configs() -> None:
-    """List the built-in experiment configs (usable by name with run/compare)."""
+    """List the built-in experiment configs (run/compare/validate) and sweeps (sweep)."""
     import tomllib
 
-    from ffotsmc_cli.config.builtin import DEFAULT_CONFIG, builtin_configs
+    from ffotsmc_cli.config.builtin import DEFAULT_CONFIG, builtin_configs, builtin_sweeps
 
-    for name, path in builtin_configs().items():
-        try:
-            desc = tomllib.loads(path.read_text()).get("description", "")
-        except (OSError, tomllib.TOMLDecodeError):
-            desc = "(unreadable)"
-        mark = " (default)" if name == DEFAULT_CONFIG else ""
-        typer.echo(f"{name}{mark}\n    {path}\n    {desc.strip().splitlines()[0] if desc else ''}")
+    for title, found in (("experiments", builtin_configs()), ("sweeps (ffotsmc sweep NAME)", builtin_sweeps())):
+        typer.echo(f"{title}:")
+        for name, path in found.items():
+            try:
+                doc = tomllib.loads(path.read_text())
+                desc = doc.get("description", "") or doc.get("sweep", {}).get("description", "")
+            except (OSError, tomllib.TOMLDecodeError):
+                desc = "(unreadable)"
+            mark = " (default)" if name == DEFAULT_CONFIG else ""
+            typer.echo(f"  {name}{mark}\n      {path}\n      {desc.strip().splitlines()[0] if desc else ''}")
 
 
 @app.callback(invoke_without_command=True)
@@ -266,9 +269,9 @@ def _main(
 
 def _register_commands() -> None:
     """Commands that live in modules of their own: identify, emulate, info and replay."""
-    from ffotsmc_cli.cli import emulate, identify, view
+    from ffotsmc_cli.cli import emulate, identify, sweep, view
 
-    for module in (identify, emulate, view):
+    for module in (identify, emulate, view, sweep):
         module.register(app)
     for command in app.registered_commands:
         _plain_metavars(command.callback)

@@ -26,12 +26,26 @@ def configs_dir() -> Path:
     return data_root() / "configs"
 
 
-def builtin_configs() -> dict[str, Path]:
-    """Built-in experiment names (``siso/paper-fig3``) -> file paths."""
+#: The folder of ``configs/`` holding sweep files, not experiments.
+SWEEPS = "sweeps"
+
+
+def _builtin(sweeps: bool) -> dict[str, Path]:
     root = configs_dir()
     if not root.is_dir():
         return {}
-    return {p.relative_to(root).with_suffix("").as_posix(): p for p in sorted(root.rglob("*.toml"))}
+    found = {p.relative_to(root).with_suffix("").as_posix(): p for p in sorted(root.rglob("*.toml"))}
+    return {k: v for k, v in found.items() if k.startswith(SWEEPS + "/") == sweeps}
+
+
+def builtin_configs() -> dict[str, Path]:
+    """Built-in experiment names (``siso/paper-fig3``) -> file paths."""
+    return _builtin(sweeps=False)
+
+
+def builtin_sweeps() -> dict[str, Path]:
+    """Built-in sweep names (``sweeps/siso-montecarlo``) -> file paths."""
+    return _builtin(sweeps=True)
 
 
 def resolve_config(name_or_path: str | None) -> Path:
@@ -41,7 +55,7 @@ def resolve_config(name_or_path: str | None) -> Path:
     p = Path(name_or_path)
     if p.exists():
         return p
-    configs = builtin_configs()
+    configs = builtin_configs() | builtin_sweeps()
     key = name_or_path.removesuffix(".toml")
     if key in configs:
         return configs[key]

@@ -377,6 +377,8 @@ def load_experiment(path: str | Path, overrides: Sequence[Any] = ()) -> tuple[Ex
 
     p = Path(path)
     data, text = read_document(p)
+    if isinstance(data.get("sweep"), dict):
+        raise ConfigError(f"{p}: is a sweep file, not an experiment; run it with `ffotsmc sweep {p}`")
     if overrides:
         data = apply_overrides(data, overrides)
         text = effective_text(data, overrides, str(p))

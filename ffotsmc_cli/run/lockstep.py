@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from ffotsmc_cli.analysis.mae import mae_deg_mm
+from ffotsmc_cli.analysis.mae import mae_deg_mm, peak_deg_mm
 from ffotsmc_cli.run.setup import RunResult, Session, StopFlag
 
 
@@ -119,4 +119,5 @@ def run_lockstep(session: Session, *, progress: bool | None = None) -> RunResult
             session.finish(status, reason, extra={"mae": mae, "wall_s": f"{wall:.6f}"})
         finally:
             plant.close()
-    return session.result(status, reason, done, wall, mae)
+    peak = peak_deg_mm(errors[:done], list(plant.revolute), None if ee_err is None else ee_err[:done])
+    return session.result(status, reason, done, wall, mae, peak=peak)

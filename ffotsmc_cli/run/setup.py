@@ -156,6 +156,8 @@ class RunResult:
     revolute: list[bool] = field(default_factory=list)
     #: Loop timing statistics (wall-clock runs): e.g. jitter_p50_us, missed_deadlines.
     timing: dict[str, float] = field(default_factory=dict)
+    #: Largest |e| per row, deg or mm (lock-step runs).
+    peak: dict[str, float] = field(default_factory=dict)
 
     @property
     def duration_s(self) -> float:
@@ -313,6 +315,7 @@ class Session:
         wall_s: float,
         mae: dict[str, float],
         timing: dict[str, float] | None = None,
+        peak: dict[str, float] | None = None,
     ) -> RunResult:
         return RunResult(
             name=self.name,
@@ -328,6 +331,7 @@ class Session:
             mae=mae,
             revolute=list(self.plant.revolute),
             timing=timing or {},
+            peak=peak or {},
         )
 
 

@@ -1,0 +1,155 @@
+"""``ffotsmc sweep SWEEP.toml --out RESULTS.sqlite`` and ``ffotsmc sweep report RESULTS.sqlite``."""
+
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+
+import typer
+from typer.core import TyperGroup
+
+from ffotsmc_cli.cli.common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_RUN_FAILED, fail
+
+
+class _RunByDefault(TyperGroup):
+    """``sweep FILE ...`` means ``sweep run FILE ...``; ``sweep report ...`` is the report."""
+
+    def resolve_command(self, ctx, args):  # noqa: ANN001, ANN201
+        if args and args[0] not in self.commands and not args[0].startswith("-"):
+            args = ["run", *args]
+        return super().resolve_command(ctx, args)
+
+
+sweep_app = typer.Typer(
+    cls=_RunByDefault,
+    help="Grids and Monte-Carlo robustness over a base config, paired across variants "
+    "(`ffotsmc sweep SWEEP.toml --out R.sqlite`, then `ffotsmc sweep report R.sqlite`).",
+    no_args_is_help=True,
+    rich_markup_mode=None,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+
+@sweep_app.command("run")
+def sweep_run(
+    sweep_file: str = typer.Argument(
+        ..., metavar="SWEEP", help="Sweep file (or built-in name, e.g. sweeps/siso-montecarlo)."
+    ),
+    out: Path = typer.Option(
+        ..., "--out", "-o", metavar="PATH", help="Results file (SQLite); never replaced unless --force."
+    ),
+    jobs: int | None = typer.Option(
+        None, "--jobs", "-j", min=1, metavar="INT", help="Local worker processes (default: cores)."
+    ),
+    scheduler: str | None = typer.Option(
+        None,
+        "--scheduler",
+        metavar="TEXT",
+        help="Run on a Dask cluster: tcp://HOST:8786 of a running `dask scheduler`.",
+    ),
+    keep_logs: Path | None = typer.Option(
+        None, "--keep-logs", metavar="PATH", help="Keep every run's MCAP log in this folder."
+    ),
+    resume: bool = typer.Option(
+        False, "--resume", help="Continue the sweep in --out: run only what has no row yet."
+    ),
+    force: bool = typer.Option(False, "--force", help="Replace --out if it exists."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Run every point of a sweep for every variant; one row per run in --out."""
+    from ffotsmc_cli.config import ConfigError
+    from ffotsmc_cli.config.builtin import resolve_config
+    from ffotsmc_cli.sweep import load_sweep, run_sweep
+
+    if resume and force:
+        raise fail("--resume and --force: choose one")
+    if scheduler is not None and jobs is not None:
+        raise fail("--jobs is for the local pool; a Dask cluster has its own workers")
+    try:
+        sweep = load_sweep(resolve_config(sweep_file))
+        outcome = run_sweep(
+            sweep,
+            out,
+            jobs=jobs,
+            scheduler=scheduler,
+            keep_logs=keep_logs,
+            resume=resume,
+            force=force,
+            progress=None if not quiet else False,
+        )
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+    except FileExistsError as exc:
+        raise fail(
+            f"--out: {exc.filename} exists; give --resume to continue it or --force to replace it"
+        ) from None
+    except OSError as exc:
+        raise fail(f"--out: {exc}", EXIT_RUN_FAILED) from None
+    counts = ", ".join(f"{k} {v}" for k, v in sorted(outcome.counts.items())) or "none"
+    typer.echo(
+        f"sweep      {sweep.name}: {sweep.n_points} points x {len(sweep.variants)} variants"
+        f" = {outcome.total} runs"
+    )
+    typer.echo(f"this call  {outcome.ran} runs ({counts}) in {outcome.wall_s:.1f} s")
+    if outcome.already_done:
+        typer.echo(f"resumed    {outcome.already_done} runs were already done")
+    typer.echo(f"results    {out}  (ffotsmc sweep report {out})")
+    if outcome.stopped_by is not None:
+        left = outcome.total - outcome.already_done - outcome.ran
+        typer.echo(f"interrupted: {left} runs left; continue with --resume", err=True)
+        raise typer.Exit(
+            EXIT_INTERRUPTED if outcome.stopped_by == signal.SIGINT else 128 + outcome.stopped_by
+        )
+
+
+@sweep_app.command("report")
+def sweep_report(
+    results: Path = typer.Argument(..., metavar="RESULTS", help="A results file written by `ffotsmc sweep`."),
+    fmt: str = typer.Option("table", "--format", metavar="TEXT", help="table | markdown | csv | json"),
+    out: Path | None = typer.Option(None, "--out", metavar="PATH", help="Write the report to this file."),
+    plot: Path | None = typer.Option(
+        None, "--plot", metavar="PATH", help="Also draw the distributions (or a 2-D grid's maps) to this PNG."
+    ),
+    row: str | None = typer.Option(
+        None, "--row", metavar="TEXT", help="Plot one row (joint1, x, ...) instead of all."
+    ),
+) -> None:
+    """Medians with bootstrap intervals, paired win rates and ratios, and where the paper's ranking holds."""
+    from ffotsmc_cli.config import ConfigError
+    from ffotsmc_cli.sweep.report import build_report, plot_report, render_report
+    from ffotsmc_cli.sweep.store import ResultStore
+
+    if fmt not in ("table", "markdown", "csv", "json"):
+        raise fail(f"--format: expected table, markdown, csv or json, got {fmt!r}")
+    try:
+        store = ResultStore.open_existing(results)
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+    try:
+        rep = build_report(store)
+        text = render_report(rep, fmt)
+        if out is None:
+            typer.echo(text, nl=False)
+        else:
+            try:
+                with open(out, "x", encoding="utf-8") as f:
+                    f.write(text)
+            except FileExistsError:
+                raise fail(f"--out: {out} exists") from None
+            except OSError as exc:
+                raise fail(f"--out: {exc}", EXIT_RUN_FAILED) from None
+            typer.echo(f"wrote {out}")
+        if plot is not None:
+            try:
+                plot_report(store, plot, row)
+            except ValueError as exc:
+                raise fail(str(exc), EXIT_BAD_INPUT) from None
+            except OSError as exc:
+                raise fail(f"--plot: {exc}", EXIT_RUN_FAILED) from None
+            typer.echo(f"wrote {plot}")
+    finally:
+        store.close()
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(sweep_app, name="sweep")

@@ -1,0 +1,155 @@
+"""``ffotsmc sweep``: grids and Monte-Carlo draws over a base experiment, paired across
+variants, run on a local pool or a Dask cluster, results in SQLite, statistics on top.
+
+``spec.py`` reads sweep files and makes the points; ``runner.py`` runs them;
+``store.py`` keeps the rows; ``report.py`` turns them into tables and plots.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+from ffotsmc_cli import __version__
+from ffotsmc_cli.config.types import ConfigError
+from ffotsmc_cli.sweep.runner import Stop, Task, run_dask, run_local
+from ffotsmc_cli.sweep.spec import Sweep, check_sweep, load_sweep
+from ffotsmc_cli.sweep.store import ResultStore
+
+__all__ = ["SweepOutcome", "load_sweep", "run_sweep"]
+
+#: Statuses that are final results (an interrupted run is not: --resume reruns it).
+FINAL = ("completed", "diverged", "crashed", "failed", "safety_stop")
+
+
+@dataclass
+class SweepOutcome:
+    total: int
+    already_done: int
+    ran: int = 0
+    failed: int = 0
+    counts: dict[str, int] = field(default_factory=dict)
+    stopped_by: int | None = None
+    wall_s: float = 0.0
+
+
+def _meta(sweep: Sweep, plant_type: str) -> dict[str, str]:
+    return {
+        "name": sweep.name,
+        "fingerprint": sweep.fingerprint,
+        "sweep_path": str(sweep.path),
+        "sweep_text": sweep.text,
+        "base_path": str(sweep.base),
+        "base_text": sweep.base.read_text(encoding="utf-8"),
+        "variants": json.dumps(sweep.variants),
+        "plant": plant_type,
+        "samples": str(sweep.samples),
+        "grid_axes": json.dumps([a.key for a in sweep.grid]),
+        "random_axes": json.dumps([a.key for a in sweep.random]),
+        "version": __version__,
+        "created_utc": datetime.now(UTC).isoformat(),
+    }
+
+
+class _Progress:
+    def __init__(self, enabled: bool, total: int, done: int, label: str) -> None:
+        self.bar = None
+        self.failed = 0
+        if enabled:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self.bar = Progress(
+                TextColumn("[bold]{task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("runs, {task.fields[failed]} failed"),
+                TimeRemainingColumn(),
+                transient=True,
+            )
+            self.bar.start()
+            self.task = self.bar.add_task(label, total=total, completed=done, failed=0)
+
+    def advance(self, failed: bool) -> None:
+        self.failed += failed
+        if self.bar is not None:
+            self.bar.update(self.task, advance=1, failed=self.failed)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def run_sweep(
+    sweep: Sweep,
+    out: str | Path,
+    *,
+    jobs: int | None = None,
+    scheduler: str | None = None,
+    keep_logs: str | Path | None = None,
+    resume: bool = False,
+    force: bool = False,
+    progress: bool | None = None,
+) -> SweepOutcome:
+    """Run every (point, variant) of ``sweep`` not yet in ``out``; see the module docstrings."""
+    plant_type = check_sweep(sweep)  # every point validated before the first run
+    points = sweep.points()
+    if resume:
+        store = ResultStore.open_existing(out)
+        if store.meta().get("fingerprint") != sweep.fingerprint:
+            store.close()
+            raise ConfigError(f"--resume: {out} holds another sweep (or the sweep file changed since)")
+    else:
+        store = ResultStore.create(out, _meta(sweep, plant_type), points, force=force)
+    done = store.done()
+    log_dir = None
+    if keep_logs is not None:
+        log_dir = Path(keep_logs)
+        log_dir.mkdir(parents=True, exist_ok=True)
+    tasks = [
+        Task(
+            p.index,
+            v,
+            p.seed,
+            str(sweep.base),
+            p.overrides,
+            None if log_dir is None else str(log_dir),
+            sweep.name,
+        )
+        for p in points
+        for v in sweep.variants
+        if (p.index, v) not in done
+    ]
+    outcome = SweepOutcome(total=len(points) * len(sweep.variants), already_done=len(done))
+    if progress is None:
+        progress = sys.stderr.isatty()
+    bar = _Progress(progress, outcome.total, len(done), sweep.name)
+    started = time.monotonic()
+
+    def on_row(row: dict) -> None:
+        status = row["status"]
+        if status not in FINAL:
+            return  # interrupted: not a result; --resume runs it again
+        store.add(row)
+        outcome.ran += 1
+        outcome.counts[status] = outcome.counts.get(status, 0) + 1
+        bad = status != "completed"
+        outcome.failed += bad
+        bar.advance(bad)
+
+    try:
+        with Stop() as stop:
+            if scheduler:
+                run_dask(tasks, scheduler, on_row, stop)
+            else:
+                run_local(tasks, max(1, jobs or os.cpu_count() or 1), on_row, stop)
+            outcome.stopped_by = stop.signal
+    finally:
+        bar.close()
+        store.close()
+        outcome.wall_s = time.monotonic() - started
+    return outcome

@@ -1,0 +1,192 @@
+"""The results of a sweep in one SQLite file (the standard library's ``sqlite3``).
+
+Tables:
+
+* ``sweep`` (key, value): the sweep file's text and fingerprint, the base config's
+  path and text, the variants, the version and start time;
+* ``points`` (point, grid, draw, seed, params): every point, with its axis values
+  as JSON, written before the first run;
+* ``runs``: one row per (point, variant), the primary key, so a resumed sweep can
+  neither lose nor duplicate a run: ``status``, ``reason``, ``samples``,
+  ``planned``, ``wall_s``, ``log_path`` (when kept), ``attempts``, ``worker``,
+  ``finished_utc``, the MAE and peak error per row as JSON (``mae``,
+  ``max_error``) and as columns (``mae_joint1`` ... ``mae_z``, ``max_joint1`` ...),
+  in degrees or mm like the paper's tables.
+
+Only the parent process writes, one committed transaction per finished run, in
+WAL mode: a sweep killed at any moment keeps every row it reported. A run that
+was interrupted (Ctrl-C) is not written, so ``--resume`` runs it again.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import sqlite3
+from collections.abc import Iterable
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from ffotsmc_cli.config.types import ConfigError
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS sweep (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS points (
+    point INTEGER PRIMARY KEY, grid INTEGER NOT NULL, draw INTEGER NOT NULL,
+    seed INTEGER NOT NULL, params TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS runs (
+    point INTEGER NOT NULL REFERENCES points(point),
+    variant TEXT NOT NULL,
+    seed INTEGER NOT NULL,
+    status TEXT NOT NULL,
+    reason TEXT NOT NULL DEFAULT '',
+    samples INTEGER,
+    planned INTEGER,
+    wall_s REAL,
+    log_path TEXT,
+    attempts INTEGER NOT NULL DEFAULT 1,
+    worker TEXT,
+    finished_utc TEXT NOT NULL,
+    mae TEXT NOT NULL DEFAULT '{}',
+    max_error TEXT NOT NULL DEFAULT '{}',
+    PRIMARY KEY (point, variant)
+);
+"""
+
+_ROW = re.compile(r"^(joint\d+|x|y|z)$")
+
+
+class ResultStore:
+    """A sweep's SQLite file (module docstring)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.db = sqlite3.connect(self.path, timeout=30)
+        self.db.execute("PRAGMA journal_mode=WAL")
+        self.db.execute("PRAGMA synchronous=NORMAL")
+        self.db.executescript(_SCHEMA)
+        self._columns = {r[1] for r in self.db.execute("PRAGMA table_info(runs)")}
+
+    # --- creating and resuming ------------------------------------------------------
+
+    @classmethod
+    def create(
+        cls, path: str | Path, meta: dict[str, str], points: Iterable[Any], *, force: bool = False
+    ) -> ResultStore:
+        """A new results file; an existing one is refused unless ``force`` (then replaced)."""
+        p = Path(path)
+        if p.is_dir():
+            raise ConfigError(f"--out: {p} is a directory")
+        if p.exists() or p.is_symlink():
+            if not force:
+                raise FileExistsError(
+                    17, "results file exists (--resume to continue it, --force to replace it)", str(p)
+                )
+            for suffix in ("", "-wal", "-shm"):
+                Path(f"{p}{suffix}").unlink(missing_ok=True)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        store = cls(p)
+        with store.db:
+            store.db.executemany("INSERT INTO sweep VALUES (?, ?)", sorted(meta.items()))
+            store.db.executemany(
+                "INSERT INTO points VALUES (?, ?, ?, ?, ?)",
+                [(pt.index, pt.grid, pt.draw, pt.seed, json.dumps(pt.params)) for pt in points],
+            )
+        return store
+
+    @classmethod
+    def open_existing(cls, path: str | Path) -> ResultStore:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"{p}: results file not found")
+        try:
+            store = cls(p)
+            store.meta()
+        except sqlite3.DatabaseError as exc:
+            raise ConfigError(f"{p}: not a sweep results file ({exc})") from None
+        if "fingerprint" not in store.meta():
+            raise ConfigError(f"{p}: not a sweep results file (no sweep table)")
+        return store
+
+    def meta(self) -> dict[str, str]:
+        return dict(self.db.execute("SELECT key, value FROM sweep"))
+
+    def done(self) -> set[tuple[int, str]]:
+        return {(p, v) for p, v in self.db.execute("SELECT point, variant FROM runs")}
+
+    # --- writing ---------------------------------------------------------------------
+
+    def _ensure_columns(self, rows: Iterable[str]) -> None:
+        for r in rows:
+            if not _ROW.match(r):
+                continue
+            for col in (f"mae_{r}", f"max_{r}"):
+                if col not in self._columns:
+                    self.db.execute(f'ALTER TABLE runs ADD COLUMN "{col}" REAL')
+                    self._columns.add(col)
+
+    def add(self, row: dict[str, Any]) -> None:
+        """Write one finished run (one committed transaction)."""
+        mae: dict[str, float] = row.get("mae", {})
+        peak: dict[str, float] = row.get("max_error", {})
+        with self.db:
+            self._ensure_columns([*mae, *peak])
+            cols = {
+                "point": row["point"],
+                "variant": row["variant"],
+                "seed": row["seed"],
+                "status": row["status"],
+                "reason": row.get("reason", ""),
+                "samples": row.get("samples"),
+                "planned": row.get("planned"),
+                "wall_s": row.get("wall_s"),
+                "log_path": row.get("log_path"),
+                "attempts": row.get("attempts", 1),
+                "worker": row.get("worker"),
+                "finished_utc": datetime.now(UTC).isoformat(),
+                "mae": json.dumps({k: _num(v) for k, v in mae.items()}),
+                "max_error": json.dumps({k: _num(v) for k, v in peak.items()}),
+            }
+            cols.update({f"mae_{k}": _num(v) for k, v in mae.items() if _ROW.match(k)})
+            cols.update({f"max_{k}": _num(v) for k, v in peak.items() if _ROW.match(k)})
+            names = ", ".join(f'"{c}"' for c in cols)
+            marks = ", ".join("?" for _ in cols)
+            self.db.execute(f"INSERT OR REPLACE INTO runs ({names}) VALUES ({marks})", list(cols.values()))
+
+    # --- reading -----------------------------------------------------------------------
+
+    def points(self) -> list[dict[str, Any]]:
+        return [
+            {"point": p, "grid": g, "draw": d, "seed": s, "params": json.loads(params)}
+            for p, g, d, s, params in self.db.execute("SELECT * FROM points ORDER BY point")
+        ]
+
+    def runs(self) -> list[dict[str, Any]]:
+        cur = self.db.execute(
+            "SELECT point, variant, seed, status, reason, samples, planned, wall_s, log_path, "
+            "attempts, worker, mae, max_error FROM runs ORDER BY point, variant"
+        )
+        keys = [d[0] for d in cur.description]
+        out = []
+        for rec in cur:
+            r = dict(zip(keys, rec, strict=True))
+            r["mae"] = {k: (math.nan if v is None else v) for k, v in json.loads(r["mae"]).items()}
+            r["max_error"] = {
+                k: (math.nan if v is None else v) for k, v in json.loads(r["max_error"]).items()
+            }
+            out.append(r)
+        return out
+
+    def close(self) -> None:
+        self.db.close()
+
+
+def _num(v: Any) -> float | None:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    return f if math.isfinite(f) else None
