@@ -246,7 +246,8 @@ def configs() -> None:
 
     from ffotsmc_cli.config.builtin import DEFAULT_CONFIG, builtin_configs, builtin_sweeps
 
-    for title, found in (("experiments", builtin_configs()), ("sweeps (ffotsmc sweep NAME)", builtin_sweeps())):
+    listing = (("experiments", builtin_configs()), ("sweeps (ffotsmc sweep NAME)", builtin_sweeps()))
+    for title, found in listing:
         typer.echo(f"{title}:")
         for name, path in found.items():
             try:

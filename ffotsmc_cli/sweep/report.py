@@ -199,7 +199,7 @@ def render_report(rep: Report, fmt: str) -> str:
         [[v, *(str(rep.counts.get(v, {}).get(s, 0)) for s in statuses)] for v in rep.variants],
     )
     out.append(
-        f"Median MAE [95 % bootstrap interval] over completed runs (n):"
+        "Median MAE [95 % bootstrap interval] over completed runs (n):"
         if not md
         else "**Median MAE [95 % bootstrap interval] over completed runs (n)**"
     )
