@@ -67,13 +67,62 @@ def run(
     gui: bool = typer.Option(False, "--gui", help="PyBullet only: open the GUI (needs a display)."),
     force: bool = typer.Option(False, "--force", help="Replace the --log file if it exists."),
     sets: list[str] = typer.Option([], "--set", help=SET_HELP),
+    from_log: Path | None = typer.Option(
+        None, "--from-log", help="Rerun the run of this log: its config, input files and variant."
+    ),
 ) -> None:
     """Run one experiment and record every tick to an MCAP file."""
+    import shutil
+    import tempfile
+
+    inputs_dir = None
+    if from_log is not None:
+        if config is not None:
+            raise _fail("--from-log: give the log or a config, not both")
+        inputs_dir = Path(tempfile.mkdtemp(prefix="ffotsmc-from-log-"))
+        try:
+            path, exp, text, logged_variant = _load_from_log(from_log, sets, inputs_dir)
+        except BaseException:
+            shutil.rmtree(inputs_dir, ignore_errors=True)
+            raise
+        variant = variant if variant is not None else logged_variant
+    else:
+        path, exp, text = _load(config, sets)
+    try:
+        _run_loaded(path, exp, text, variant, log, quiet, dry_run, gui, force)
+    finally:
+        if inputs_dir is not None:
+            shutil.rmtree(inputs_dir, ignore_errors=True)
+
+
+def _load_from_log(log_path: Path, sets: list[str], folder: Path):  # noqa: ANN202
+    """A logged run's config with its inputs restored (run/inputs.py), and its variant."""
+    from ffotsmc_cli.config import ConfigError
+    from ffotsmc_cli.config.experiment import parse_experiment
+    from ffotsmc_cli.config.overrides import apply_overrides, effective_text, parse_overrides
+    from ffotsmc_cli.logs import LogError, read_log
+    from ffotsmc_cli.run.inputs import config_from_log
+
+    try:
+        logged = read_log(log_path)
+        data, notes = config_from_log(logged, folder)
+        overrides = parse_overrides(sets)
+        data = apply_overrides(data, overrides)
+        exp = parse_experiment(data, f"{log_path} (its config.toml)", folder)
+    except (LogError, ConfigError) as exc:
+        raise _fail(str(exc)) from None
+    for note in notes:
+        typer.echo(f"note: {note}", err=True)
+    source = f"the log {log_path}"
+    text = effective_text(data, overrides, source) if overrides else logged.config_text or ""
+    return log_path, exp, text, logged.meta.get("variant")
+
+
+def _run_loaded(path, exp, text, variant, log, quiet, dry_run, gui, force) -> None:  # noqa: ANN001, PLR0913
     from ffotsmc_cli.config import ConfigError
     from ffotsmc_cli.control.controller import canonical_variant
     from ffotsmc_cli.run import run_experiment
 
-    path, exp, text = _load(config, sets)
     if variant is not None:
         try:
             variant = canonical_variant(variant)

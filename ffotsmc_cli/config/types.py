@@ -35,8 +35,18 @@ UnitIntervalList = Annotated[
 ]
 
 
+#: Prefix naming a file shipped with ffotsmc (``builtin:trajectories/assembly.toml``),
+#: so that a copied config still finds it.
+BUILTIN = "builtin:"
+
+
 def resolve_path(value: str, info: ValidationInfo) -> str:
-    """A path from a config, made absolute relative to the config file's folder."""
+    """A path from a config, made absolute relative to the config file's folder;
+    ``builtin:<rel>`` names a file of the installed data (``configs/``, ``trajectories/``)."""
+    if value.startswith(BUILTIN):
+        from ffotsmc_cli.config.builtin import data_root
+
+        return str((data_root() / value[len(BUILTIN) :]).resolve())
     base = (info.context or {}).get("base_dir") or Path.cwd()
     p = Path(value).expanduser()
     return str(p if p.is_absolute() else (Path(base) / p).resolve())

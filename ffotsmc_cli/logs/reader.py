@@ -135,6 +135,8 @@ class RunLog:
     damage: str = ""
     #: The sample count of the end record (``None`` without an end record).
     samples_expected: int | None = None
+    #: Attachments other than the config (the run's input files), name -> bytes.
+    attachments: dict[str, bytes] = field(default_factory=dict, repr=False)
 
     @property
     def samples(self) -> int:
@@ -327,6 +329,7 @@ class _Scan:
         self.meta: dict[str, str] | None = None
         self.end: dict[str, str] | None = None
         self.config_text: str | None = None
+        self.attachments: dict[str, bytes] = {}
         self.schemas: dict[int, Any] = {}
         self.channels: dict[int, Any] = {}
         self.counts: dict[int, int] = {}
@@ -360,6 +363,8 @@ class _Scan:
         elif op == _OP_ATTACHMENT:
             if rec.name == CONFIG_ATTACHMENT and self.config_text is None:
                 self.config_text = bytes(rec.data).decode("utf-8", "replace")
+            elif rec.name != CONFIG_ATTACHMENT:
+                self.attachments.setdefault(rec.name, bytes(rec.data))
         elif op == _OP_DATA_END:
             self.data_end = True
         elif rec is not None:
@@ -678,6 +683,7 @@ def _assemble(p: Path, scan: _Scan, size: int, footer_ok: bool) -> RunLog:
         meta=scan.meta,
         end=scan.end,
         config_text=scan.config_text,
+        attachments=scan.attachments,
         truncated=bool(truncation),
         data=data,
         schema_text=schema_text,

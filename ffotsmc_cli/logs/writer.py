@@ -407,6 +407,7 @@ class LogWriter:
         start_time_ns: int,
         chunk_size: int = 256 * 1024,
         overwrite: bool = False,
+        attachments: Sequence[tuple[str, str, bytes]] = (),
     ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -429,6 +430,8 @@ class LogWriter:
             m.attachment(
                 start_time_ns, start_time_ns, CONFIG_ATTACHMENT, "application/toml", config_text.encode()
             )
+            for name, media_type, data in attachments:  # the run's input files (run/inputs.py)
+                m.attachment(start_time_ns, start_time_ns, name, media_type, data)
             sid = m.schema(TICK_SCHEMA, "ros2msg", self.schema_text.encode())
             self._cid = m.channel(TICK_TOPIC, "cdr", sid, {"n_joints": str(n)})
             js_sid = m.schema(JOINT_STATE_SCHEMA, "ros2msg", JOINT_STATE_MSGDEF.encode())

@@ -37,6 +37,7 @@ from ffotsmc_cli.control.trajectory import ConstantReference, SineReference, Tra
 from ffotsmc_cli.logs import LogWriter, git_revision
 from ffotsmc_cli.plants.base import KINEMATICS, Plant, make_plant, plant_class
 from ffotsmc_cli.plants.perturbed import perturbed
+from ffotsmc_cli.run.inputs import attachments_for
 
 # --- the parts of a run, from the config ---------------------------------------------
 
@@ -374,6 +375,8 @@ def prepare(
         plant.connect()
         ref_ee = plant.forward_kinematics(ref_x) if KINEMATICS in plant.capabilities else None
         meta = run_metadata(exp, variant, plant, planned, config_label)
+        attachments, inputs = attachments_for(exp)
+        meta["inputs"] = json.dumps(inputs)
         meta.update(extra_metadata or {})
         writer = LogWriter(
             path,
@@ -384,6 +387,7 @@ def prepare(
             start_time_ns=time.time_ns(),
             chunk_size=exp.log.chunk_size_bytes,
             overwrite=overwrite,
+            attachments=attachments,
         )
     except BaseException:
         plant.close()
