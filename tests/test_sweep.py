@@ -302,3 +302,22 @@ def test_sweep_of_a_hardware_config_is_refused(tmp_path: Path) -> None:
     )
     with pytest.raises(ConfigError, match="hardware plant"):
         run_sweep(load_sweep(spec), tmp_path / "x.sqlite", progress=False)
+
+
+@pytest.mark.parametrize("sig, rc", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_signal_stops_the_sweep_keeps_its_rows_and_leaves_no_worker(
+    tmp_path: Path, sig: int, rc: int
+) -> None:
+    out = tmp_path / "r.sqlite"
+    proc = _start(["sweep", str(sweep_file(tmp_path, duration=4.0)), "--out", str(out), "-j", "2", "-q"])
+    _wait_rows(out, 2, proc)
+    workers = _children(proc.pid)
+    t0 = time.monotonic()
+    proc.send_signal(sig)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == rc, stderr
+    assert time.monotonic() - t0 < 20
+    assert "continue with --resume" in stderr
+    kept = rows(out)
+    assert 2 <= len(kept) < 12 and all(r["status"] == "completed" for r in kept)
+    assert not [w for w in workers if Path(f"/proc/{w}").exists()]
