@@ -33,6 +33,7 @@ def test_values_are_toml_and_bare_words_are_strings() -> None:
         ("controller..lambda1=3", "not a dotted key"),
         ("controller.lambda1=1 2", "not a TOML value"),
         ("controller.lambda1*=x", "must be a number"),
+        ("plant.x0+=[1]", "must be a number"),
     ],
 )
 def test_malformed_overrides_are_one_line(spec: str, words: str) -> None:
@@ -45,10 +46,10 @@ def test_scale_index_and_nested_tables() -> None:
     out = apply_overrides(
         data,
         parse_overrides(
-            ["controller.Mo*=0.5", "controller.k1*=2", "controller.Mo[1]=7", "plant.disturbance.kind=none"]
+            ["controller.Mo*=0.5", "controller.k1+=2", "controller.Mo[1]=7", "plant.disturbance.kind=none"]
         ),
     )
-    assert out == {"controller": {"Mo": [1.0, 7.0], "k1": 6.0}, "plant": {"disturbance": {"kind": "none"}}}
+    assert out == {"controller": {"Mo": [1.0, 7.0], "k1": 5.0}, "plant": {"disturbance": {"kind": "none"}}}
     assert data["controller"]["Mo"] == [2.0, 4.0]  # the input is not changed
     with pytest.raises(ConfigError, match="not in the config"):
         apply_overrides(data, parse_overrides(["controller.eta*=2"]))

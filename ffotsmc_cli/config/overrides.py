@@ -6,7 +6,8 @@ A key is a dotted path into the TOML document (``controller.lambda1``,
 (``5``, ``1e-3``, ``[10, 10, 10]``, ``"TSMCSPO"``, ``true``); a bare word that is
 not a TOML value (``TSMCSPO``) is taken as a string, as a shell user would
 expect. ``KEY*=FACTOR`` multiplies the value the config has (every element of a
-list), which is how sweeps express "Mo error x0.5" or "friction +50 %".
+list), which is how sweeps express "Mo error x0.5" or "friction +50 %";
+``KEY+=OFFSET`` adds to it ("start 0.01 rad away from the reference").
 
 Overrides are applied to the parsed document before validation, so an
 overridden config is checked exactly like a file (an unknown key or a wrong
@@ -35,7 +36,7 @@ _BARE_WORD = re.compile(r"^[A-Za-z_][A-Za-z0-9_.:/+-]*$")
 
 @dataclass(frozen=True)
 class Override:
-    """One ``--set``: ``key`` (dotted, maybe ending in ``[i]``), ``op`` "=" or "*=", ``value``."""
+    """One ``--set``: ``key`` (dotted, maybe ending in ``[i]``), ``op`` "=", "*=" or "+=", ``value``."""
 
     key: str
     op: str
@@ -69,13 +70,13 @@ def parse_value(text: str) -> Any:
 
 
 def parse_override(spec: str) -> Override:
-    """``KEY=VALUE`` or ``KEY*=FACTOR`` -> :class:`Override`; ConfigError with one line if malformed."""
+    """``KEY=VALUE``, ``KEY*=FACTOR`` or ``KEY+=OFFSET`` -> :class:`Override` (one-line ConfigError)."""
     if "=" not in spec:
         raise ConfigError(f"--set {spec!r}: expected KEY=VALUE (e.g. controller.lambda1=5)")
     key, value = spec.split("=", 1)
     op = "="
-    if key.endswith("*"):
-        key, op = key[:-1], "*="
+    if key.endswith(("*", "+")):
+        key, op = key[:-1], key[-1] + "="
     key = key.strip()
     if not _KEY.match(key):
         raise ConfigError(f"--set {spec!r}: {key!r} is not a dotted key (e.g. plant.disturbance.amplitude)")
@@ -83,8 +84,8 @@ def parse_override(spec: str) -> Override:
         v = parse_value(value)
     except ConfigError as exc:
         raise ConfigError(f"--set {key}: {exc}") from None
-    if op == "*=" and not _is_number(v):
-        raise ConfigError(f"--set {key}*=: the factor must be a number, given {value!r}")
+    if op != "=" and not _is_number(v):
+        raise ConfigError(f"--set {key}{op}: the operand must be a number, given {value!r}")
     return Override(key, op, v)
 
 
@@ -96,12 +97,14 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
-def _scale(value: Any, factor: float, key: str) -> Any:
+def _combine(value: Any, operand: float, op: str, key: str) -> Any:
+    """``value * operand`` or ``value + operand``, element-wise for a list of numbers."""
+    f = (lambda x: x * operand) if op == "*=" else (lambda x: x + operand)
     if _is_number(value):
-        return value * factor
+        return f(value)
     if isinstance(value, list) and value and all(_is_number(x) for x in value):
-        return [x * factor for x in value]
-    raise ConfigError(f"--set {key}*=: {key} holds {value!r}, not a number or a list of numbers")
+        return [f(x) for x in value]
+    raise ConfigError(f"--set {key}{op}: {key} holds {value!r}, not a number or a list of numbers")
 
 
 def apply_override(data: dict[str, Any], ov: Override) -> None:
@@ -111,18 +114,18 @@ def apply_override(data: dict[str, Any], ov: Override) -> None:
     for i, part in enumerate(parents):
         child = node.get(part)
         if child is None:
-            if ov.op == "*=":
-                raise ConfigError(f"--set {ov.key}*=: {'.'.join(ov.path[: i + 1])} is not in the config")
+            if ov.op != "=":
+                raise ConfigError(f"--set {ov.key}{ov.op}: {'.'.join(ov.path[: i + 1])} is not in the config")
             child = node[part] = {}
         elif not isinstance(child, dict):
             raise ConfigError(f"--set {ov.key}: {'.'.join(ov.path[: i + 1])} is a value, not a table")
         node = child
     idx = ov.index
     if idx is None:
-        if ov.op == "*=":
+        if ov.op != "=":
             if leaf not in node:
-                raise ConfigError(f"--set {ov.key}*=: {ov.key} is not in the config (nothing to scale)")
-            node[leaf] = _scale(node[leaf], ov.value, ov.key)
+                raise ConfigError(f"--set {ov.key}{ov.op}: {ov.key} is not in the config (nothing to change)")
+            node[leaf] = _combine(node[leaf], ov.value, ov.op, ov.key)
         else:
             node[leaf] = ov.value
         return
@@ -134,7 +137,7 @@ def apply_override(data: dict[str, Any], ov: Override) -> None:
         )
     if idx >= len(seq):
         raise ConfigError(f"--set {ov.key}: index {idx} is beyond the list's {len(seq)} elements")
-    seq[idx] = _scale(seq[idx], ov.value, ov.key) if ov.op == "*=" else ov.value
+    seq[idx] = _combine(seq[idx], ov.value, ov.op, ov.key) if ov.op != "=" else ov.value
 
 
 def apply_overrides(data: dict[str, Any], overrides: Sequence[Override]) -> dict[str, Any]:

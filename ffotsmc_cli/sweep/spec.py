@@ -65,7 +65,8 @@ def _keys(v: Any) -> Any:
 
 class _Axis(_Strict):
     key: Keys
-    op: Literal["set", "scale"] = "set"
+    #: "set" replaces the base value, "scale" multiplies it, "add" adds to it.
+    op: Literal["set", "scale", "add"] = "set"
 
     _k = field_validator("key", mode="before")(_keys)
 
@@ -206,7 +207,7 @@ class Sweep:
                     *((a, v[d]) for a, v in zip(self.random, draws, strict=True)),
                 ]:
                     for key in axis.key:
-                        ovs.append(Override(key, "*=" if axis.op == "scale" else "=", value))
+                        ovs.append(Override(key, _OPS[axis.op], value))
                     params[_label(axis)] = value
                 seed = int(np.random.SeedSequence([self.seed, index]).generate_state(1, np.uint64)[0] >> 1)
                 ovs.append(Override("perturbation.seed", "=", seed))
@@ -225,13 +226,16 @@ class Sweep:
         return [a.values[j] for j in rng.integers(0, len(a.values), n)]
 
 
+_OPS = {"set": "=", "scale": "*=", "add": "+="}
+
+
 def _paper_rank(v: str) -> int:
     return PAPER_ORDER.index(v) if v in PAPER_ORDER else len(PAPER_ORDER)
 
 
 def _label(axis: _Axis) -> str:
     key = "=".join(axis.key)
-    return f"{key} (x)" if axis.op == "scale" else key
+    return {"scale": f"{key} (x)", "add": f"{key} (+)"}.get(axis.op, key)
 
 
 _AXIS_MODELS: dict[str, type[_Axis]] = {
@@ -293,10 +297,10 @@ def load_sweep(path: str | Path) -> Sweep:
         except ConfigError as exc:
             raise ConfigError(f"{p}: axis[{i}].key: {exc}") from None
         (grid if isinstance(axis, GridAxis) else random).append(axis)  # type: ignore[arg-type]
-        if axis.op == "scale":
+        if axis.op != "set":
             vals = axis.values if isinstance(axis, (GridAxis, ChoiceAxis)) else []
             if any(not isinstance(v, (int, float)) or isinstance(v, bool) for v in vals):
-                raise ConfigError(f'{p}: axis[{i}]: op = "scale" needs numbers, given {vals}')
+                raise ConfigError(f"{p}: axis[{i}]: op = {axis.op!r} needs numbers, given {vals}")
     keys = [k for a in (*grid, *random) for k in a.key]
     dup = sorted({k for k in keys if keys.count(k) > 1})
     if dup:
