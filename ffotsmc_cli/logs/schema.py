@@ -19,6 +19,17 @@ Format
   the file in one encoding family (ros2msg/CDR, the ``ros2`` profile), which
   every consumer of the first topic already decodes, and because ROS tooling
   accepts it. :class:`JointStateEncoder` writes it without a generic serialiser.
+* Topics for Foxglove's 3D panel, where the plant names a URDF (``urdf`` in its
+  metadata; written by ``viewer/foxglove_topics.py``, all ros2msg/CDR):
+  ``/robot_description`` (``std_msgs/msg/String``, the URDF text, once, with
+  relative mesh paths made absolute ``file://`` URIs so that a desktop viewer
+  finds them), ``/tf_static`` (``tf2_msgs/msg/TFMessage``, once: the fixed
+  joints and the end-effector frame), ``/tf`` (the movable joints' parent ->
+  child transforms, computed from x by ``viewer/urdf_kinematics.py``) and
+  ``/end_effector/actual``, ``/end_effector/desired``
+  (``geometry_msgs/msg/PointStamped`` in the URDF's root frame), the last three
+  at a decimated rate (``TF_RATE_HZ``). Other code adds topics of its own through
+  ``LogWriter.add_channel`` / ``LogWriter.write_raw``.
 * Message ``log_time`` is the run's start (UTC, ns) plus the control time, so a
   simulated run replays on robot time and a hardware run on wall-clock time.
 * Attachment ``config.toml``: the experiment file exactly as run.
@@ -39,6 +50,7 @@ import json
 import re
 import struct
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -177,6 +189,149 @@ class JointStateEncoder:
                 effort,
             )
         )
+
+
+#: Foxglove-ready topics (module docstring).
+ROBOT_DESCRIPTION_TOPIC = "/robot_description"
+TF_TOPIC = "/tf"
+TF_STATIC_TOPIC = "/tf_static"
+EE_ACTUAL_TOPIC = "/end_effector/actual"
+EE_DESIRED_TOPIC = "/end_effector/desired"
+STRING_SCHEMA = "std_msgs/msg/String"
+TF_SCHEMA = "tf2_msgs/msg/TFMessage"
+POINT_STAMPED_SCHEMA = "geometry_msgs/msg/PointStamped"
+
+_SEP = "\n" + "=" * 80 + "\n"
+_HEADER_DEFS = (
+    "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n"
+    + _SEP
+    + "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n"
+)
+STRING_MSGDEF = "string data\n"
+POINT_STAMPED_MSGDEF = (
+    "std_msgs/Header header\ngeometry_msgs/Point point\n"
+    + _SEP
+    + _HEADER_DEFS
+    + _SEP
+    + "MSG: geometry_msgs/Point\nfloat64 x\nfloat64 y\nfloat64 z\n"
+)
+TF_MSGDEF = (
+    "geometry_msgs/TransformStamped[] transforms\n"
+    + _SEP
+    + "MSG: geometry_msgs/TransformStamped\nstd_msgs/Header header\nstring child_frame_id\n"
+    + "geometry_msgs/Transform transform\n"
+    + _SEP
+    + _HEADER_DEFS
+    + _SEP
+    + "MSG: geometry_msgs/Transform\ngeometry_msgs/Vector3 translation\ngeometry_msgs/Quaternion rotation\n"
+    + _SEP
+    + "MSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z\n"
+    + _SEP
+    + "MSG: geometry_msgs/Quaternion\nfloat64 x\nfloat64 y\nfloat64 z\nfloat64 w\n"
+)
+
+
+class _CdrTemplate:
+    """A CDR message of fixed layout: built once with its constant parts (strings,
+    counts, padding), then refilled per message at the recorded offsets.
+
+    Offsets count from the end of the 4-byte encapsulation header, as CDR aligns.
+    """
+
+    def __init__(self) -> None:
+        self.buf = bytearray(CDR_LE_HEADER)
+        self.slots: list[tuple[int, struct.Struct]] = []
+
+    def _align(self, n: int) -> None:
+        body = len(self.buf) - 4
+        self.buf += bytes(_align(body, n) - body)
+
+    def u32(self, v: int) -> None:
+        self._align(4)
+        self.buf += struct.pack("<I", v)
+
+    def string(self, s: str) -> None:
+        raw = s.encode("utf-8")
+        self.u32(len(raw) + 1)
+        self.buf += raw + b"\x00"
+
+    def slot(self, fmt: str) -> int:
+        """Reserve room for ``fmt`` (one primitive kind); return the slot number."""
+        st = struct.Struct("<" + fmt)
+        self._align(struct.calcsize(fmt[-1]))
+        self.slots.append((len(self.buf), st))
+        self.buf += bytes(st.size)
+        return len(self.slots) - 1
+
+    def stamp(self) -> int:
+        self._align(4)
+        self.slots.append((len(self.buf), struct.Struct("<iI")))
+        self.buf += bytes(8)
+        return len(self.slots) - 1
+
+
+def encode_string(text: str) -> bytes:
+    """std_msgs/msg/String in CDR."""
+    t = _CdrTemplate()
+    t.string(text)
+    return bytes(t.buf)
+
+
+class PointStampedEncoder:
+    """geometry_msgs/msg/PointStamped in CDR, for one fixed ``frame_id``."""
+
+    def __init__(self, frame_id: str) -> None:
+        t = _CdrTemplate()
+        t.stamp()
+        t.string(frame_id)
+        t.slot("3d")
+        self._t = t
+        (self._so, self._ss), (self._po, self._ps) = t.slots
+
+    def encode(self, stamp_ns: int, xyz: Sequence[float]) -> bytes:
+        buf = self._t.buf
+        sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+        self._ss.pack_into(buf, self._so, sec, nsec)
+        self._ps.pack_into(buf, self._po, float(xyz[0]), float(xyz[1]), float(xyz[2]))
+        return bytes(buf)
+
+
+class TFMessageEncoder:
+    """tf2_msgs/msg/TFMessage in CDR for a fixed list of (parent, child) frames.
+
+    Frame names never change within a run, so every string, count and padding
+    byte is laid out once; a message is then one stamp and seven float64 per
+    transform written into the template (``struct.pack_into``).
+    """
+
+    def __init__(self, frames: Sequence[tuple[str, str]]) -> None:
+        t = _CdrTemplate()
+        t.u32(len(frames))
+        self._slots = []
+        for parent, child in frames:
+            st = t.stamp()
+            t.string(parent)
+            t.string(child)
+            tr = t.slot("7d")  # translation x, y, z; rotation x, y, z, w (8-aligned, contiguous)
+            self._slots.append((t.slots[st], t.slots[tr]))
+        self._t = t
+        self.n = len(frames)
+
+    def encode(self, stamp_ns: int, translation: Any, rotation: Any) -> bytes:
+        """``translation`` (n, 3) m, ``rotation`` (n, 4) quaternions (x, y, z, w)."""
+        buf = self._t.buf
+        sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+        values = np.concatenate(
+            (
+                np.asarray(translation, dtype=np.float64).reshape(self.n, 3),
+                np.asarray(rotation).reshape(self.n, 4),
+            ),
+            axis=1,
+        ).tolist()
+        for ((so, ss), (vo, vs)), row in zip(self._slots, values, strict=True):
+            ss.pack_into(buf, so, sec, nsec)
+            vs.pack_into(buf, vo, *row)
+        return bytes(buf)
 
 
 _TYPES = {"float64": "<f8", "uint64": "<u8", "uint8": "u1", "int32": "<i4", "float32": "<f4"}

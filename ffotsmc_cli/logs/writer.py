@@ -437,6 +437,9 @@ class LogWriter:
             m._out.close()  # the descriptor, not the file: what is written stays
             raise
         self._js = JointStateEncoder(self.joint_state_names)
+        self._schema_ids: dict[tuple[str, str, str], int] = {}
+        #: The log time (ns) of the last tick written, for messages that go with it.
+        self.last_time_ns = self._start_ns
         self.samples = 0
         self._next_k = 0  # one past the last sample index written, for the end record
         self._closed = False
@@ -542,8 +545,41 @@ class LogWriter:
         )
         self.samples += 1
         self._next_k = k + 1
+        self.last_time_ns = ts
         if len(chunk) >= m.chunk_size:
             m.finish_chunk()
+
+    def add_channel(
+        self,
+        topic: str,
+        schema_name: str,
+        schema_text: str,
+        *,
+        schema_encoding: str = "ros2msg",
+        message_encoding: str = "cdr",
+        metadata: dict[str, str] | None = None,
+    ) -> int:
+        """Register a topic of one's own (any time before its first message); returns the
+        channel id for :meth:`write_raw`. A schema with the same name, encoding and text
+        is written once and shared. The records go out at once, as top-level records
+        before the chunk that will hold the topic's messages, so the crash guarantee
+        holds for these topics too."""
+        if self._closed:
+            raise ValueError("log already finished")
+        key = (schema_name, schema_encoding, schema_text)
+        sid = self._schema_ids.get(key)
+        if sid is None:
+            sid = self._schema_ids[key] = self._mcap.schema(
+                schema_name, schema_encoding, schema_text.encode()
+            )
+        return self._mcap.channel(topic, message_encoding, sid, dict(metadata or {}))
+
+    def write_raw(self, channel: int, log_time_ns: int, payload: bytes, sequence: int = 0) -> None:
+        """Append one already-encoded message (with its CDR header, for ``cdr``) to a channel
+        of :meth:`add_channel`, into the same chunks as the ticks."""
+        if self._closed:
+            raise ValueError("log already finished")
+        self._mcap.add(channel, int(log_time_ns), sequence & 0xFFFFFFFF, payload)
 
     def finish(self, status: str, reason: str = "", extra: dict[str, Any] | None = None) -> None:
         """Write how the run ended and close the file (idempotent)."""

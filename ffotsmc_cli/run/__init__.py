@@ -25,6 +25,7 @@ def run_experiment(
     dry_run: bool = False,
     controller: Any = None,
     overwrite: bool = False,
+    view: Any = None,
 ) -> RunResult:
     """Run one experiment on its plant, logging every tick; the loop follows the plant's clock.
 
@@ -32,6 +33,7 @@ def run_experiment(
     ``controller`` replaces the one built from the config (tests inject one that
     goes non-finite). Raises :class:`ConfigError` for what cannot be run; every
     end after the run has started is a status of the returned :class:`RunResult`.
+    ``view``: a live view (``viewer.live.LiveViewSpec``).
     """
     from ffotsmc_cli.plants.base import plant_class
 
@@ -51,6 +53,7 @@ def run_experiment(
         controller=controller,
         extra_metadata=extra,
         overwrite=overwrite,
+        view=view,
     )
     if wall:
         from ffotsmc_cli.run.realtime import run_realtime

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import time
 from pathlib import Path
+from typing import Any
 
 import ffotsmc_cli.config as C
 from ffotsmc_cli.control.controller import canonical_variant
@@ -14,8 +15,11 @@ from ffotsmc_cli.run.setup import RunResult, StopFlag, utc_stamp
 
 
 def _run_one(args: tuple) -> RunResult:
-    exp, text, variant, path, label = args
-    return run_experiment(exp, text, variant=variant, log_path=path, progress=False, config_label=label)
+    exp, text, variant, path, label, view = args
+    view = None if view is None else view.for_variant(variant)
+    return run_experiment(
+        exp, text, variant=variant, log_path=path, progress=False, config_label=label, view=view
+    )
 
 
 def run_variants(
@@ -26,6 +30,7 @@ def run_variants(
     log_dir: str | Path | None = None,
     jobs: int | None = None,
     config_label: str = "",
+    view: Any = None,
 ) -> list[RunResult]:
     """Run the same experiment once per variant (everything else identical).
 
@@ -33,6 +38,7 @@ def run_variants(
     ``<log_dir>/<name>-compare-<stamp>/<VARIANT>.mcap``. Ctrl-C (SIGINT, SIGTERM)
     stops the runs in progress (each closes its log as "interrupted") and starts
     no further one; the results returned are those of the runs that started.
+    ``view``: a live view (``viewer.live.LiveViewSpec``), one recording per run.
     """
     from concurrent.futures import ProcessPoolExecutor
 
@@ -44,7 +50,7 @@ def run_variants(
     while folder.exists():
         folder = folder.with_name(f"{exp.name}-compare-{utc_stamp()}-{i}")
         i += 1
-    tasks = [(exp, config_text, v, folder / f"{v}.mcap", config_label) for v in variants]
+    tasks = [(exp, config_text, v, folder / f"{v}.mcap", config_label, view) for v in variants]
     jobs = max(1, jobs or min(len(tasks), os.cpu_count() or 1))
     if plant_class(exp.plant.type).clock == "wall":
         jobs = 1  # one arm: its runs one after the other, never two on the bus at once

@@ -245,6 +245,12 @@ class Session:
     writer: LogWriter
     log_path: Path
     metadata: dict[str, str]
+    #: The log's Foxglove topics (/tf ...; ``viewer/foxglove_topics.py``) and the live view
+    #: (``viewer/live.py``), each called after the tick is written; None when off.
+    topics: Any = None
+    view: Any = None
+    #: Why the Foxglove topics are off, for the end record ('' when on or not applicable).
+    topics_note: str = ""
 
     @property
     def h(self) -> float:
@@ -299,9 +305,18 @@ class Session:
             overrun,
             log_time_ns,
         )
+        if self.topics is not None:
+            self.topics.tick(k, x, self.ref_x[k], ee, None if ee is None else self.ref_ee[k])
+        if self.view is not None:
+            self.view(k, x, d, tau, ee, period_s, compute_s, feedback_age_s)
 
     def finish(self, status: str, reason: str, extra: dict[str, Any] | None = None) -> None:
-        """Close the log with how the run ended (idempotent)."""
+        """Close the live view, then the log with how the run ended (idempotent)."""
+        extra = dict(extra or {})
+        if self.view is not None:
+            extra["live_view"] = self.view.close()
+        if self.topics_note:
+            extra["foxglove_topics"] = self.topics_note
         self.writer.finish(status, reason, extra=extra)
 
     def result(
@@ -340,11 +355,12 @@ def prepare(
     controller: SlidingModeController | None = None,
     extra_metadata: dict[str, str] | None = None,
     overwrite: bool = False,
+    view: Any = None,
 ) -> Session:
     """Everything a loop needs for one run (module docstring). The plant is connected;
     on any failure here it is closed again and nothing is left open. An existing
     log file is never replaced unless ``overwrite`` (FileExistsError, before the
-    plant is built)."""
+    plant is built). ``view``: a ``viewer.live.LiveViewSpec`` to watch the run live."""
     from ffotsmc_cli.run.safety import check_reference
 
     variant = canonical_variant(variant or exp.controller.variant)
@@ -360,11 +376,13 @@ def prepare(
     if not overwrite and (path.exists() or path.is_symlink()):
         raise FileExistsError(17, "log file exists (use --force to replace it)", str(path))
     plant = make_plant(exp.plant, h)
+    live = writer = None
     try:
         plant.connect()
         ref_ee = plant.forward_kinematics(ref_x) if KINEMATICS in plant.capabilities else None
         meta = run_metadata(exp, variant, plant, planned, config_label)
         meta.update(extra_metadata or {})
+        live = _live_view(view, exp, variant, plant, meta, ref_x, ref_ee)
         writer = LogWriter(
             path,
             n_joints=plant.n_joints,
@@ -375,7 +393,50 @@ def prepare(
             chunk_size=exp.log.chunk_size_bytes,
             overwrite=overwrite,
         )
-    except BaseException:
+        topics, note = _foxglove_topics(writer, meta, plant, h)
+    except BaseException as exc:
+        if writer is not None:  # the Foxglove topics failed (a write error): the file says so
+            writer.finish("crashed", f"setup: {type(exc).__name__}: {exc}")
+        if live is not None:
+            live.close()
         plant.close()
         raise
-    return Session(exp, variant, plant, ctrl, ref_x, ref_v, ref_a, ref_ee, writer, path, meta)
+    return Session(
+        exp, variant, plant, ctrl, ref_x, ref_v, ref_a, ref_ee, writer, path, meta, topics, live, note
+    )
+
+
+def _foxglove_topics(writer: LogWriter, meta: dict[str, str], plant: Plant, h: float) -> tuple[Any, str]:
+    """/robot_description, /tf_static, /tf and the end-effector points, where the plant names
+    a URDF (``viewer/foxglove_topics.py``); a URDF they cannot use only turns them off."""
+    from ffotsmc_cli.viewer.foxglove_topics import TF_RATE_HZ, FoxgloveTopics, kinematics_from_metadata
+    from ffotsmc_cli.viewer.urdf_kinematics import UrdfError
+
+    try:
+        kin = kinematics_from_metadata(meta, list(plant.joint_names))
+    except UrdfError as exc:
+        return None, f"off: {exc}"
+    if kin is None:
+        return None, ""
+    return FoxgloveTopics(writer, kin, round(1.0 / (TF_RATE_HZ * h))), ""
+
+
+def _live_view(
+    spec: Any, exp: C.Experiment, variant: str, plant: Plant, meta: dict[str, str], ref_x: Any, ref_ee: Any
+) -> Any:
+    if spec is None:
+        return None
+    from ffotsmc_cli.viewer.live import LiveView
+
+    return LiveView(
+        spec,
+        name=exp.name,
+        variant=variant,
+        joint_names=list(plant.joint_names),
+        revolute=list(plant.revolute),
+        h=exp.run.sample_time_s,
+        wall_clock=plant.clock == "wall",
+        metadata=meta,
+        ref_x=ref_x,
+        ref_ee=ref_ee,
+    ).start()
