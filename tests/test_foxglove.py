@@ -36,7 +36,9 @@ def exact_iiwa_config(tmp_path: Path, seconds: float) -> Path:
     text = (configs_dir() / "sim-iiwa" / "assembly.toml").read_text()
     text = text.replace("[run]\n", f"[run]\nduration_s = {seconds}\n", 1)
     text = text.replace(
-        "[trajectory]", "[plant.actuator]\nencoder_counts_per_rev = [0]\ndelay_samples = [0]\n\n[trajectory]", 1
+        "[trajectory]",
+        "[plant.actuator]\nencoder_counts_per_rev = [0]\ndelay_samples = [0]\n\n[trajectory]",
+        1,
     )
     text = re.sub(r'file = "\.\./\.\./trajectories/', f'file = "{configs_dir().parent}/trajectories/', text)
     cfg = tmp_path / "iiwa-short.toml"
@@ -219,7 +221,9 @@ def test_add_channel_and_write_raw_keep_the_crash_guarantee(tmp_path: Path) -> N
     assert [m.data for _, m in full["/extra/text"]][:2] == ["tick 1", "tick 3"]
     with path.open("rb") as f:
         summary = make_reader(f).get_summary()
-    assert summary is not None and len([s for s in summary.schemas.values() if s.name.endswith("String")]) == 1
+    assert (
+        summary is not None and len([s for s in summary.schemas.values() if s.name.endswith("String")]) == 1
+    )
 
 
 def test_tf_encoder_layout_against_the_decoder() -> None:
@@ -233,7 +237,9 @@ def test_tf_encoder_layout_against_the_decoder() -> None:
     rng = np.random.default_rng(1)
     t, r = rng.normal(size=(4, 3)), rng.normal(size=(4, 4))
     data = enc.encode(1_234_567_890_123, t, r)
-    dec = DecoderFactory().decoder_for("cdr", Schema(id=1, name=TF_SCHEMA, encoding="ros2msg", data=TF_MSGDEF.encode()))
+    dec = DecoderFactory().decoder_for(
+        "cdr", Schema(id=1, name=TF_SCHEMA, encoding="ros2msg", data=TF_MSGDEF.encode())
+    )
     assert dec is not None
     msg = dec(data)
     for i, tr in enumerate(msg.transforms):

@@ -123,7 +123,17 @@ def summarize(log: RunLog) -> dict[str, Any]:
         "chunks": log.chunks,
         "timing": log_timing(log),
         "mae": mae_rows(log),
+        "live_view": _live_view(log),
     }
+
+
+def _live_view(log: RunLog) -> dict[str, Any] | None:
+    """The live view's entry of the end record (frames sent, dropped), if the run had one."""
+    try:
+        v = json.loads((log.end or {}).get("live_view", "null"))
+    except ValueError:
+        return None
+    return v if isinstance(v, dict) else None
 
 
 def _num(v: float | None, fmt: str = ".4g") -> str:
@@ -177,6 +187,14 @@ def render_info(s: dict[str, Any]) -> str:
                 f"max {_num(st['max'])}",
             )
     row("overruns", str(tm.get("overruns", 0)))
+    lv = s.get("live_view")
+    if lv:
+        err = f", {lv.get('send_errors', 0)} send errors ({lv['error']})" if lv.get("error") else ""
+        row(
+            "live view",
+            f"{lv.get('frames_sent', 0)} frames sent, {lv.get('frames_dropped', 0)} dropped "
+            f"at {_num(lv.get('rate_hz'))} Hz{err}",
+        )
     for name, v in s["mae"].items():
         unit = "mm" if name in ("x", "y", "z") else ("deg" if _revolute_row(s, name) else "mm")
         row(f"MAE {name}", f"{_num(v, '.6g')} {unit}")

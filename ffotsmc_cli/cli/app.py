@@ -12,6 +12,7 @@ from ffotsmc_cli.cli.common import EXIT_BAD_INPUT, EXIT_RUN_FAILED
 from ffotsmc_cli.cli.common import fail as _fail
 from ffotsmc_cli.cli.common import load as _load
 from ffotsmc_cli.cli.common import with_path as _with_path
+from ffotsmc_cli.cli import view as _view
 
 app = typer.Typer(
     name="ffotsmc",
@@ -66,8 +67,16 @@ def run(
     ),
     gui: bool = typer.Option(False, "--gui", help="PyBullet only: open the GUI (needs a display)."),
     force: bool = typer.Option(False, "--force", help="Replace the --log file if it exists."),
+    # The live view (cli/view.py), shared with compare.
+    spawn: bool = _view.LIVE_SPAWN,
+    connect: str | None = _view.LIVE_CONNECT,
+    serve: bool = _view.LIVE_SERVE,
+    save: Path | None = _view.LIVE_SAVE,
+    view_rate: float = _view.LIVE_RATE,
+    grpc_port: int = _view.LIVE_GRPC_PORT,
+    web_port: int = _view.LIVE_WEB_PORT,
 ) -> None:
-    """Run one experiment and record every tick to an MCAP file."""
+    """Run one experiment and record every tick to an MCAP file (and watch it live in Rerun)."""
     from ffotsmc_cli.config import ConfigError
     from ffotsmc_cli.control.controller import canonical_variant
     from ffotsmc_cli.run import run_experiment
@@ -83,6 +92,7 @@ def run(
         if exp.plant.type != "pybullet":
             raise _fail('--gui: only for plant.type = "pybullet"')
         exp = exp.model_copy(update={"plant": exp.plant.model_copy(update={"gui": True})})
+    live = _view.live_setup(spawn, connect, serve, save, view_rate, grpc_port, web_port)
     try:
         res = run_experiment(
             exp,
@@ -93,6 +103,7 @@ def run(
             progress=None if not quiet else False,
             config_label=str(path),
             overwrite=force,
+            view=live.spec,
         )
     except ConfigError as exc:
         raise _fail(_with_path(path, exc)) from None
@@ -101,6 +112,7 @@ def run(
     except OSError as exc:
         raise _fail(f"cannot write log: {exc}", EXIT_RUN_FAILED) from None
     _print_summary(res)
+    live.serve_until_stopped()
     if res.status == "diverged":
         typer.echo(f"error: run diverged: {res.reason}; log valid up to there: {res.log_path}", err=True)
         raise typer.Exit(EXIT_RUN_FAILED)
@@ -122,6 +134,14 @@ def compare(
     plot: Path | None = typer.Option(
         None, "--plot", help="Also draw the tracking errors over time to this PNG (Fig. 6 style)."
     ),
+    # The live view (cli/view.py), shared with run; configs only.
+    spawn: bool = _view.LIVE_SPAWN,
+    connect: str | None = _view.LIVE_CONNECT,
+    serve: bool = _view.LIVE_SERVE,
+    save: Path | None = _view.LIVE_SAVE,
+    view_rate: float = _view.LIVE_RATE,
+    grpc_port: int = _view.LIVE_GRPC_PORT,
+    web_port: int = _view.LIVE_WEB_PORT,
 ) -> None:
     """MAE table (eq. (37)) of several variants on one config, or of finished logs."""
     from ffotsmc_cli.analysis.mae import build_table, mae_for_table, render, table_from_logs
@@ -134,6 +154,8 @@ def compare(
     if logs and len(logs) != len(inputs):
         raise _fail("compare takes either one config or .mcap logs, not both")
     if logs:
+        if spawn or connect is not None or serve or save is not None:
+            raise _fail("--spawn/--connect/--serve/--save: the live view is for runs of a config, not logs")
         try:
             table = table_from_logs(logs)
         except LogError as exc:
@@ -146,8 +168,11 @@ def compare(
 
         path, exp, text = _load(inputs[0])
         names = _variants_arg(variants)
+        live = _view.live_setup(spawn, connect, serve, save, view_rate, grpc_port, web_port)
         try:
-            results = run_variants(exp, text, names, log_dir=log_dir, jobs=jobs, config_label=str(path))
+            results = run_variants(
+                exp, text, names, log_dir=log_dir, jobs=jobs, config_label=str(path), view=live.spec
+            )
         except ConfigError as exc:
             raise _fail(_with_path(path, exc)) from None
         except OSError as exc:
@@ -179,6 +204,8 @@ def compare(
         except (LogError, OSError) as exc:
             raise _fail(f"--plot: {exc}", EXIT_RUN_FAILED) from None
         typer.echo(f"wrote {plot}")
+    if not logs:
+        live.serve_until_stopped()
 
 
 def _emit(text: str, out: Path | None) -> None:

@@ -130,3 +130,105 @@ def _serve_until_stopped(server) -> None:  # noqa: ANN001
     finally:
         signal.signal(signal.SIGTERM, old)
         server.stop()
+
+
+# --- the live view options of `run` and `compare` ---------------------------------------
+# One block of options shared by both commands (the replay's words where they mean
+# the same); cli/app.py puts them in the commands' signatures.
+
+LIVE_SPAWN = typer.Option(
+    False, "--spawn", help="Watch live: open the native Rerun viewer (needs a display)."
+)
+LIVE_CONNECT = typer.Option(
+    None,
+    "--connect",
+    help="Watch live in a running Rerun viewer/server: PORT, HOST:PORT or rerun+http://.../proxy.",
+)
+LIVE_SERVE = typer.Option(
+    False,
+    "--serve",
+    help="Watch live in a web viewer served on 127.0.0.1 (only); kept up after the run until Ctrl-C.",
+)
+LIVE_SAVE = typer.Option(
+    None, "--save", help="Record the live view to this .rrd file (compare: one per variant)."
+)
+LIVE_RATE = typer.Option(50.0, "--view-rate", help="Live view: ticks sent per second (Hz).")
+LIVE_GRPC_PORT = typer.Option(9876, "--grpc-port", help="--serve/--spawn: gRPC port of the viewer.")
+LIVE_WEB_PORT = typer.Option(9090, "--web-port", help="--serve: HTTP port of the web viewer.")
+
+
+class LiveSetup:
+    """What the live-view options started: the spec for the runs, the web server."""
+
+    def __init__(self, spec, server) -> None:  # noqa: ANN001
+        self.spec, self.server = spec, server
+
+    def serve_until_stopped(self) -> None:
+        """With --serve: keep the web viewer up for the finished run until Ctrl-C."""
+        if self.server is not None:
+            typer.echo(f"web viewer: {self.server.web_url}  (127.0.0.1 only; Ctrl-C to stop)")
+            _serve_until_stopped(self.server)
+
+    def stop(self) -> None:
+        if self.server is not None:
+            self.server.stop()
+
+
+def live_setup(
+    spawn: bool,
+    connect: str | None,
+    serve: bool,
+    save: Path | None,
+    rate_hz: float,
+    grpc_port: int,
+    web_port: int,
+) -> LiveSetup:
+    """Check the live-view options and start what they ask for (a viewer, a web server)
+    before the run; one ``error:`` line and exit 2 for a bad one. The server is stopped
+    when the command ends, however it ends."""
+    import click
+
+    from ffotsmc_cli.viewer.live import LiveViewSpec
+    from ffotsmc_cli.viewer.replay import (
+        LocalWebServer,
+        ReplayError,
+        check_reachable,
+        grpc_url,
+        has_display,
+        rerun_executable,
+    )
+
+    if not (spawn or connect is not None or serve or save is not None):
+        return LiveSetup(None, None)
+    if save is not None and save.suffix != ".rrd":
+        raise _fail(f"--save: expected a .rrd file name, got {save}")
+    if not rate_hz > 0:
+        raise _fail(f"--view-rate: expected a rate above 0 Hz, got {rate_hz:g}")
+    if spawn and serve:
+        raise _fail("--spawn and --serve: choose one viewer (or --connect the other)")
+    if spawn and not has_display():
+        raise _fail(
+            "--spawn: no display to open the Rerun viewer on (DISPLAY is not set); use --serve or --save"
+        )
+    urls: list[str] = []
+    server = None
+    try:
+        if connect is not None:
+            url = grpc_url(connect)
+            check_reachable(url)
+            urls.append(url)
+        if serve:
+            server = LocalWebServer(grpc_port, web_port)
+            server.start()
+            click.get_current_context().call_on_close(server.stop)
+            urls.append(server.grpc_url)
+        if spawn:
+            import rerun as rr
+
+            rr.spawn(port=grpc_port, connect=False, executable_path=rerun_executable())
+            urls.append(f"rerun+http://127.0.0.1:{grpc_port}/proxy")
+    except ReplayError as exc:
+        if server is not None:
+            server.stop()
+        raise _fail(str(exc)) from None
+    return LiveSetup(LiveViewSpec(connect=tuple(dict.fromkeys(urls)), save=save, rate_hz=rate_hz), server)

@@ -1,0 +1,209 @@
+"""The live Rerun view of `run` and `compare`: real runs streamed to a real Rerun gRPC server
+that the test starts on 127.0.0.1 (``rerun --serve-grpc --save``), read back from the .rrd
+the server saved; a server that goes away mid-run; bad options.
+
+Nothing here is timed: the view's cost is measured by benchmarks/bench_live_view.py.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from conftest import write_config
+from ffotsmc_cli.cli import app
+from ffotsmc_cli.logs import read_log
+from ffotsmc_cli.viewer.replay import rerun_executable
+from test_can_config import can_config
+from test_foxglove import exact_iiwa_config
+from test_replay import chunk_rows, rerun_env
+
+runner = CliRunner()
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class RerunServer:
+    """``rerun --serve-grpc`` on 127.0.0.1, saving what it receives to an .rrd file."""
+
+    def __init__(self, rrd: Path) -> None:
+        self.port = free_port()
+        self.rrd = rrd
+        self.proc = subprocess.Popen(
+            [
+                rerun_executable(),
+                "--serve-grpc",
+                "--bind",
+                "127.0.0.1",
+                "--port",
+                str(self.port),
+                "--save",
+                str(rrd),
+            ],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            env=rerun_env(),
+        )
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", self.port)) == 0:
+                    return
+            assert self.proc.poll() is None, "rerun server exited"
+            time.sleep(0.1)
+        self.stop()
+        raise AssertionError("rerun server did not listen")
+
+    def rows_when(self, entity: str, at_least: int, timeout_s: float = 20.0) -> dict[str, int]:
+        """The .rrd's rows per entity once ``entity`` has ``at_least`` rows (the server writes as it goes)."""
+        deadline = time.monotonic() + timeout_s
+        rows: dict[str, int] = {}
+        while time.monotonic() < deadline:
+            if self.rrd.exists() and self.rrd.stat().st_size:
+                rows = chunk_rows(self.rrd)
+                if rows.get(entity, 0) >= at_least:
+                    return rows
+            time.sleep(0.3)
+        return rows
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+@pytest.fixture
+def server(tmp_path: Path) -> Iterator[RerunServer]:
+    srv = RerunServer(tmp_path / "server.rrd")
+    try:
+        yield srv
+    finally:
+        srv.stop()
+
+
+def test_a_live_arm_run_reaches_the_server_and_its_rrd(tmp_path: Path, server: RerunServer) -> None:
+    log, own = tmp_path / "arm.mcap", tmp_path / "live.rrd"
+    cfg = exact_iiwa_config(tmp_path, 0.5)
+    res = runner.invoke(
+        app,
+        [
+            "run",
+            str(cfg),
+            "--log",
+            str(log),
+            "-q",
+            "--connect",
+            f"127.0.0.1:{server.port}",
+            "--save",
+            str(own),
+        ],
+    )
+    assert res.exit_code == 0, res.stderr
+    run = read_log(log)
+    view = json.loads(run.end["live_view"])
+    # 250 ticks at 2 ms, 50 Hz: every 10th tick, none dropped.
+    assert view["every_ticks"] == 10 and view["frames_sent"] == 25 and view["frames_dropped"] == 0
+    assert view["send_errors"] == 0
+    for rows in (server.rows_when("/joints/lbr_iiwa_joint_7/tau", 26), chunk_rows(own)):
+        for j in range(1, 8):
+            assert rows[f"/joints/lbr_iiwa_joint_{j}/x/x"] == 25 + 1  # the frames + the static style
+            assert rows[f"/joints/lbr_iiwa_joint_{j}/x/x_d"] == 26
+            assert rows[f"/tf/lbr_iiwa_joint_{j}"] == 25  # the arm in 3D, posed by x
+        assert rows["/timing/period"] == 26
+        assert rows["/robot/end_effector/actual"] >= 25
+        assert "/robot/end_effector/desired_path" in rows
+        assert len([e for e in rows if "/visual_geometries/" in e]) == 8  # the URDF's meshes
+
+
+def test_a_viewer_that_goes_away_mid_run_does_not_stop_the_run(tmp_path: Path, server: RerunServer) -> None:
+    """The real-time loop on the emulated CAN arm, streaming to a server that is killed
+    while the run goes on: the run completes every cycle, and the end record counts the frames."""
+    cfg = write_config(tmp_path, can_config(duration_s=3.0, emulate='in_process = true\nclock = "sync"'))
+    log = tmp_path / "can.mcap"
+    killed = threading.Event()
+
+    seen: dict[str, int] = {}
+
+    def kill_when_data_arrives() -> None:
+        seen.update(server.rows_when("/timing/period", 10, timeout_s=60))
+        server.proc.kill()
+        server.proc.wait()
+        killed.set()
+
+    th = threading.Thread(target=kill_when_data_arrives, daemon=True)
+    th.start()
+    res = runner.invoke(
+        app, ["run", str(cfg), "--log", str(log), "-q", "--connect", f"127.0.0.1:{server.port}"]
+    )
+    th.join(timeout=60)
+    assert killed.is_set()
+    assert res.exit_code == 0, res.stderr
+    run = read_log(log)
+    assert run.end["status"] == "completed"
+    timing = json.loads(run.end["timing"])
+    assert run.samples + timing["skipped_periods"] == 1500
+    view = json.loads(run.end["live_view"])
+    assert view["frames_sent"] + view["frames_dropped"] == pytest.approx(run.samples / 10, abs=2)
+    # The server went away while the run had most of its frames still to send.
+    assert 10 <= seen["/timing/period"] - 1 < view["frames_sent"] + view["frames_dropped"] - 50
+    assert "live view" in runner.invoke(app, ["info", str(log)]).stdout
+
+
+def test_compare_streams_one_recording_per_variant(tmp_path: Path) -> None:
+    text = (Path(__file__).parents[1] / "configs" / "siso" / "paper-fig3.toml").read_text()
+    import re
+
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(re.sub(r"(?m)^duration_s = .*$", "duration_s = 0.2", text))
+    rrd = tmp_path / "cmp.rrd"
+    res = runner.invoke(
+        app,
+        [
+            "compare",
+            str(cfg),
+            "--variants",
+            "SMCSPO,FFOTSMCSPO",
+            "--log-dir",
+            str(tmp_path),
+            "--save",
+            str(rrd),
+        ],
+    )
+    assert res.exit_code == 0, res.stderr
+    for v in ("SMCSPO", "FFOTSMCSPO"):
+        rows = chunk_rows(tmp_path / f"cmp-{v}.rrd")
+        assert rows["/joints/joint1/e"] == 10 + 1  # 100 ticks, every 10th, + the style
+
+
+def test_bad_live_options_are_one_line_exit_2(tmp_path: Path) -> None:
+    cfg = tmp_path / "s.toml"
+    cfg.write_text((Path(__file__).parents[1] / "configs" / "siso" / "paper-fig3.toml").read_text())
+    for args, words in (
+        (["--connect", f"127.0.0.1:{free_port()}"], "no Rerun viewer or server"),
+        (["--save", str(tmp_path / "x.png")], "expected a .rrd"),
+        (["--save", str(tmp_path / "x.rrd"), "--view-rate", "0"], "--view-rate"),
+    ):
+        res = runner.invoke(app, ["run", str(cfg), "--log", str(tmp_path / "never.mcap"), "-q", *args])
+        assert res.exit_code == 2, (args, res.stderr)
+        lines = res.stderr.strip().splitlines()
+        assert len(lines) == 1 and words in lines[0], lines
+        assert not (tmp_path / "never.mcap").exists()
+    res = runner.invoke(app, ["compare", str(tmp_path / "a.mcap"), "--save", str(tmp_path / "x.rrd")])
+    assert res.exit_code == 2 and "not logs" in res.stderr
