@@ -2,34 +2,40 @@
 
 The loop calls the view once per tick (``Session.log``); the view keeps every
 ``every``-th tick (``rate_hz``, default 50 Hz: the 3D arm and the plots move
-smoothly, and a 2 ms loop pays for one tick in ten) and hands it on as one
-copied row to a bounded queue. A sender thread drains the queue every
-:data:`BATCH_S` and sends the batch as columns (one ``send_columns`` per
-entity, the replay's entities and blueprint, ``rerun_layout.py``) to the
-sinks: a viewer or server over gRPC, and/or an .rrd file.
+smoothly, and a 2 ms loop pays for one tick in ten) and writes it as one
+fixed-size row of float64 into a pipe to a child process
+(``viewer/live_sender.py``), which sends batches of rows to the sinks as columns
+under the replay's entities and blueprint (``rerun_layout.py``): viewers or
+servers over gRPC, and/or an .rrd file.
 
-What the loop's thread does is a modulo, one ``numpy.concatenate`` and a
-``deque.append``: it never waits for the sender, the network or a viewer. A
-full queue (the sender fell behind, or is stuck on a viewer that stopped
-reading) drops the tick and counts it; the count, the frames sent and any send
-error go into the log's end record (``live_view``) and ``ffotsmc info``. A
-viewer that is closed or unreachable mid-run costs its frames, never the run:
-sending errors are caught in the sender thread, and closing waits at most
-``close_timeout_s`` for the last batch.
+The pipe is the bounded queue (1 MiB where Linux allows, else 64 KiB: seconds
+of rows). Its write end is non-blocking, and a row is smaller than ``PIPE_BUF``,
+so a write either puts the whole row in or fails at once: a full pipe (the
+sender fell behind, or is stuck on a viewer) drops the tick and counts it, and
+the loop's thread never waits for the sender, the network or a viewer. A
+sender that died costs its frames, never the run. The frames sent and dropped
+and any send error go into the log's end record (``live_view``) and
+``ffotsmc info``; closing waits at most ``close_timeout_s`` for the last batch.
 
-Why a thread and not a process: the sender is mostly Rerun's own Rust code
-(batching, encoding, gRPC run in Rerun's threads); the Python part per batch is
-about 60 calls. ``benchmarks/bench_live_view.py`` measures what it costs the
-lock-step loop per tick and the real-time loop's period jitter with and
-without it.
+Why a process and not a thread: a sender thread holds the GIL for the ~60
+``send_columns`` calls of every batch, and the real-time loop then waits for it
+at its release; measured with ``benchmarks/bench_live_view.py`` (period jitter
+p99 0.35-0.6 ms with a thread, on this 2-core machine), which also measures the
+cost per tick in the lock-step loop. The child is started before the loop
+raises its own priority, and sets normal scheduling for itself.
 """
 
 from __future__ import annotations
 
-import collections
 import contextlib
-import threading
-import time
+import json
+import math
+import os
+import select
+import struct
+import subprocess
+import sys
+import tempfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -37,12 +43,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ffotsmc_cli.viewer import rerun_layout as L
+from ffotsmc_cli.viewer.live_sender import row_fields
 
-#: How often the sender thread sends what the loop queued (s).
-BATCH_S = 0.05
-#: Rows of x, e, s, psi_hat, tau (and ee) per queued tick.
-_ROW_FIELDS = ("x", "e", "s", "psi_hat", "tau")
+#: How long the view waits for its sender to start (s).
+READY_TIMEOUT_S = 60.0
+#: Linux's fcntl to resize a pipe (fcntl.F_SETPIPE_SZ where the module has it).
+_F_SETPIPE_SZ = 1031
 
 
 @dataclass(frozen=True)
@@ -56,8 +62,6 @@ class LiveViewSpec:
     connect: tuple[str, ...] = ()
     save: Path | None = None
     rate_hz: float = 50.0
-    #: Ticks the queue holds before it drops (about 5 s at 50 Hz).
-    queue_size: int = 256
     close_timeout_s: float = 5.0
 
     def for_variant(self, variant: str) -> LiveViewSpec:
@@ -95,13 +99,12 @@ class LiveViewStats:
         return out
 
 
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return f"{type(exc).__name__}: {text.splitlines()[0] if text else ''}".rstrip(": ")
+class LiveViewError(RuntimeError):
+    """A live view that cannot start (one line)."""
 
 
 class LiveView:
-    """The live view of one run (module docstring). ``start`` opens the sinks; the
+    """The live view of one run (module docstring). ``start`` starts the sender; the
     instance is then the per-tick hook; ``close`` returns the end-record entry."""
 
     def __init__(
@@ -119,67 +122,86 @@ class LiveView:
         ref_ee: NDArray[np.float64] | None,
     ) -> None:
         self.spec = spec
-        self.name, self.variant = name, variant
-        self.n = len(joint_names)
+        self.n = n = len(joint_names)
         self.ref_x, self.ref_ee = ref_x, ref_ee
-        self.h = h
         self.every = max(1, round(1.0 / (spec.rate_hz * h))) if spec.rate_hz > 0 else 1
         self.stats = LiveViewStats(rate_hz=1.0 / (self.every * h), every=self.every)
-        self._meta = metadata
-        self._joint_names, self._revolute, self._wall = list(joint_names), list(revolute), wall_clock
-        self._queue: collections.deque[tuple] = collections.deque()
-        self._limit = max(1, int(spec.queue_size))
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._rec: Any = None
-        self._pairs: list[tuple[int, Any]] = []
+        self.row_bytes = 8 * sum(w for _f, w in row_fields(n))
+        if self.row_bytes > select.PIPE_BUF:
+            raise LiveViewError(
+                f"live view: {n} joints make a row larger than one pipe write; at most 80 joints"
+            )
+        self._cfg = {
+            "name": name,
+            "variant": variant,
+            "n_joints": n,
+            "joint_names": list(joint_names),
+            "revolute": list(revolute),
+            "h": h,
+            "wall_clock": wall_clock,
+            "has_ee": ref_ee is not None,
+            "metadata": {k: metadata[k] for k in ("urdf", "urdf_joint_names") if metadata.get(k)},
+            "connect": list(spec.connect),
+            "save": str(spec.save) if spec.save is not None else "",
+            "rate_hz": self.stats.rate_hz,
+            "every": self.every,
+            "close_timeout_s": spec.close_timeout_s,
+        }
+        self._head = struct.Struct("<4d")
+        self._nan3 = np.full(3, math.nan).tobytes()
+        self._proc: subprocess.Popen | None = None
+        self._fd = -1
+        self._err: Any = None
         self._closed = False
 
-    # --- setup (before the loop) -------------------------------------------------------
-
     def start(self) -> LiveView:
-        """Open the sinks, send the blueprint, the URDF and the reference path; start the sender."""
-        import rerun as rr
+        """Start the sender and hand it the run's description and reference path."""
+        import ffotsmc_cli
 
-        notes = self.stats.notes
-        tree = None
-        if self._meta.get("urdf"):
-            tree = L.load_urdf_tree(Path(self._meta["urdf"]), notes)
-        self.layout = L.Layout(
-            joint_names=self._joint_names,
-            revolute=self._revolute,
-            has_ee=self.ref_ee is not None,
-            feedback_age=self._wall,
-            robot_root=f"/robot/{tree.name}" if tree is not None else None,
-            root_frame=tree.root_link().name if tree is not None else None,
+        ref = self.ref_ee[:: self.every] if self.ref_ee is not None else None
+        self._cfg["ref_rows"] = 0 if ref is None else len(ref)
+        pkg_root = str(Path(ffotsmc_cli.__file__).resolve().parents[1])
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (pkg_root, env.get("PYTHONPATH", "")) if p)
+        self._err = tempfile.TemporaryFile()  # noqa: SIM115 - closed in close()
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "ffotsmc_cli.viewer.live_sender"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=self._err,
+            env=env,
         )
-        rec = rr.RecordingStream("ffotsmc")
-        sinks: list[Any] = [rr.GrpcSink(url) for url in self.spec.connect]
-        if self.spec.save is not None:
-            self.spec.save.parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(str(self.spec.save)))
-        rec.set_sinks(*sinks, default_blueprint=L.blueprint(self.layout))
-        rec.send_recording_name(f"{self.name} {self.variant} (live)")
-        L.log_styles(rec, self.layout)
-        if tree is not None:
-            tree.log_urdf_to_recording(rec)
-            self._pairs = L.joint_map(tree, self._meta.get("urdf_joint_names", ""), self._joint_names, notes)
-        if self.layout.has_ee:
-            L.log_end_effector_static(rec, self.layout.root_frame, {"ee_d": self.ref_ee})
-        rec.log(
-            "/run/info",
-            rr.TextDocument(
-                f"{self.name}, {self.variant}: live at {self.stats.rate_hz:g} Hz (every {self.every} ticks)",
-                media_type="text/plain",
-            ),
-            static=True,
-        )
-        self._rec = rec
-        self._thread = threading.Thread(target=self._sender, name="ffotsmc-live-view", daemon=True)
-        self._thread.start()
+        assert self._proc.stdin is not None
+        fd = self._proc.stdin.fileno()
+        with contextlib.suppress(OSError):
+            import fcntl
+
+            fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", _F_SETPIPE_SZ), 1 << 20)
+        head = json.dumps(self._cfg).encode() + b"\n"
+        try:
+            os.write(fd, head)  # blocking: the sender reads it first thing
+            if ref is not None:
+                data = np.ascontiguousarray(ref, dtype="<f8").tobytes()
+                view = memoryview(data)
+                while view:
+                    view = view[os.write(fd, view) :]
+        except OSError as exc:
+            self.close()
+            raise LiveViewError(f"live view: the sender did not start ({exc})") from None
+        if not self._wait_ready():
+            self.close()
+            raise LiveViewError(f"live view: the sender did not start: {self._last_error_line()}")
+        os.set_blocking(fd, False)
+        self._fd = fd
         return self
 
-    # --- the loop's side ---------------------------------------------------------------
+    def _wait_ready(self) -> bool:
+        """Wait (bounded) for the sender's ``ready``: its imports and sinks are done before
+        the loop starts, so they neither compete with the first ticks nor fail unseen."""
+        assert self._proc is not None and self._proc.stdout is not None
+        out = self._proc.stdout
+        ready, _, _ = select.select([out], [], [], READY_TIMEOUT_S)
+        return bool(ready) and out.readline().strip() == b"ready"
 
     def __call__(
         self,
@@ -195,79 +217,74 @@ class LiveView:
         """Per tick, in the loop's thread: keep every ``every``-th tick, never wait."""
         if k % self.every:
             return
-        q = self._queue
-        if len(q) >= self._limit:
+        ref_ee = self.ref_ee
+        row = b"".join(
+            (
+                self._head.pack(k, period_s, compute_s, feedback_age_s),
+                x.tobytes(),
+                self.ref_x[k].tobytes(),
+                d.e.tobytes(),
+                d.s.tobytes(),
+                d.psi_hat.tobytes(),
+                tau.tobytes(),
+                self._nan3 if ee is None else ee.tobytes(),
+                self._nan3 if ref_ee is None else ref_ee[k].tobytes(),
+            )
+        )
+        if len(row) != self.row_bytes or self._fd < 0:  # not float64 arrays, or no sender
             self.stats.frames_dropped += 1
             return
-        parts = (x, d.e, d.s, d.psi_hat, tau) if ee is None else (x, d.e, d.s, d.psi_hat, tau, ee)
-        q.append((k, np.concatenate(parts), period_s, compute_s, feedback_age_s))
+        try:
+            os.write(self._fd, row)
+        except BlockingIOError:  # the pipe is full: the sender is behind
+            self.stats.frames_dropped += 1
+            return
+        except OSError:  # the sender is gone
+            self.stats.frames_dropped += 1
+            self._fd = -1
+            return
         self.stats.frames_queued += 1
 
-    # --- the sender thread ---------------------------------------------------------------
-
-    def _sender(self) -> None:
-        while not self._stop.wait(BATCH_S):
-            self._send_batch()
-        self._send_batch()
-
-    def _send_batch(self) -> None:
-        q = self._queue
-        items = []
-        while q:
-            items.append(q.popleft())
-        if not items or self._rec is None:
-            return
-        try:
-            self._send(items)
-            self.stats.frames_sent += len(items)
-        except Exception as exc:  # noqa: BLE001 - a viewer's failure must never reach the loop
-            self.stats.send_errors += 1
-            if not self.stats.error:
-                self.stats.error = _first_line(exc)
-
-    def _send(self, items: list[tuple]) -> None:
-        n = self.n
-        k = np.array([it[0] for it in items], dtype=np.int64)
-        rows = np.stack([it[1] for it in items])
-        t = k * self.h
-        cols: dict[str, NDArray] = {f: rows[:, i * n : (i + 1) * n] for i, f in enumerate(_ROW_FIELDS)}
-        cols["x_d"] = self.ref_x[k]
-        cols["period_s"] = np.array([it[2] for it in items])
-        cols["compute_s"] = np.array([it[3] for it in items])
-        cols["feedback_age_s"] = np.array([it[4] for it in items])
-        rec = self._rec
-        L.send_signals(rec, self.layout, t, k, cols)
-        if self._pairs:
-            L.send_robot(rec, self._pairs, t, k, cols["x"])
-        if self.ref_ee is not None and rows.shape[1] == 5 * n + 3:
-            L.send_end_effector(rec, t, k, {"ee": rows[:, 5 * n :], "ee_d": self.ref_ee[k]})
-
-    # --- the end -----------------------------------------------------------------------
-
     def close(self) -> dict[str, Any]:
-        """Stop the sender after its last batch, flush (bounded), disconnect; the end-record entry."""
+        """End of input for the sender; wait (bounded) for its last batch and statistics."""
         if self._closed:
             return self.stats.record()
         self._closed = True
-        self._stop.set()
-        deadline = time.monotonic() + self.spec.close_timeout_s
-        if self._thread is not None:
-            self._thread.join(timeout=self.spec.close_timeout_s)
-            if self._thread.is_alive():
-                self.stats.notes.append("the sender was still busy when the run closed its log")
-        self.stats.frames_dropped += len(self._queue)  # left unsent by a stuck sender
-        self._queue.clear()
-        rec = self._rec
-        if rec is not None:
+        proc, st = self._proc, self.stats
+        self._fd = -1
+        if proc is not None:
+            if proc.stdin is not None:
+                with contextlib.suppress(OSError):
+                    proc.stdin.close()
+                proc.stdin = None  # communicate() must not flush the closed pipe
             try:
-                rec.flush(timeout_sec=max(0.1, deadline - time.monotonic()))
-            except Exception as exc:  # noqa: BLE001 - a viewer that went away: noted, not raised
-                self.stats.send_errors += 1
-                if not self.stats.error:
-                    self.stats.error = _first_line(exc)
-            with contextlib.suppress(Exception):
-                rec.disconnect()
-        return self.stats.record()
+                out, _ = proc.communicate(timeout=self.spec.close_timeout_s + 5.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                out, _ = proc.communicate()
+                st.notes.append("the sender did not finish in time and was stopped")
+            got: dict[str, Any] = {}
+            with contextlib.suppress(ValueError, IndexError):
+                got = json.loads(out.decode().strip().splitlines()[-1])
+            st.frames_sent = int(got.get("frames_sent", 0))
+            st.send_errors += int(got.get("send_errors", 0))
+            st.error = st.error or str(got.get("error", ""))
+            st.notes += [str(n) for n in got.get("notes", [])]
+            if not got:
+                st.notes.append(f"the sender ended with code {proc.returncode}: {self._last_error_line()}")
+            # Queued but never sent: in the pipe when the sender died.
+            st.frames_dropped += max(0, st.frames_queued - st.frames_sent)
+        if self._err is not None:
+            self._err.close()
+            self._err = None
+        return st.record()
+
+    def _last_error_line(self) -> str:
+        if self._err is None:
+            return "no output"
+        self._err.seek(0)
+        lines = [ln for ln in self._err.read().decode(errors="replace").splitlines() if ln.strip()]
+        return lines[-1][:200] if lines else "no output"
 
 
-__all__ = ["BATCH_S", "LiveView", "LiveViewSpec", "LiveViewStats"]
+__all__ = ["LiveView", "LiveViewError", "LiveViewSpec", "LiveViewStats"]
