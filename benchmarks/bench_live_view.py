@@ -5,9 +5,10 @@
 1. Lock-step loop (the simulated iiwa, configs/sim-iiwa/assembly.toml, shortened):
    wall time per tick of the loop (the view's close at the end excluded) without
    the view, with the view saving an .rrd file, and with the view streaming
-   to a Rerun gRPC server on 127.0.0.1 (``rerun --serve-grpc``, started here, standing in for a viewer); best of ``--repeat``
-   interleaved runs. Also the hook's own cost in the loop's thread (the modulo,
-   the row copy and the queue append), timed in isolation.
+   to a Rerun gRPC server on 127.0.0.1 (``rerun --serve-grpc``, started here,
+   standing in for a viewer); best of ``--repeat`` interleaved runs. Also the
+   hook's own cost in the loop's thread (the modulo, the row and its write into
+   the sender's pipe), timed in isolation.
 2. Real-time loop (the emulated CAN iiwa, configs/can/emulated-iiwa.toml, the
    whole hardware path on the virtual bus): ``--cycles`` cycles without the view
    and with it streaming to the gRPC server, alternating, ``--repeat`` times
