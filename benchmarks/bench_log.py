@@ -10,7 +10,8 @@ encoders (``struct`` + :class:`JointStateEncoder`), so the difference is the
 writer itself. Prints microseconds per tick (mean over all ticks, chunk
 compression included; median; p99; the worst tick, a chunk flush), the best of
 ``--repeat`` runs, and what a SIGKILL at a few points loses with each writer (the
-crash guarantee: at most one chunk). The project's rule (``logs/writer.py``):
+crash guarantee: at most one chunk). A third row is our writer with the
+Foxglove topics of the iiwa (``viewer/foxglove_topics.py``) on top. The project's rule (``logs/writer.py``):
 switch to mcap's Writer if it keeps the guarantee and costs at most 2 us per tick
 more. Not a test: numbers depend on the machine.
 """
@@ -76,6 +77,26 @@ class OursTick:
         self.w.finish("completed")
 
 
+class OursFoxgloveTick(OursTick):
+    """The project's writer plus the Foxglove topics of an arm with a URDF (the iiwa):
+    /robot_description and /tf_static once, /tf and both end-effector points at 50 Hz."""
+
+    def __init__(self, path: Path) -> None:
+        import pybullet_data
+
+        from ffotsmc_cli.viewer.foxglove_topics import TF_RATE_HZ, FoxgloveTopics
+        from ffotsmc_cli.viewer.urdf_kinematics import ArmKinematics, UrdfModel
+
+        super().__init__(path)
+        model = UrdfModel.from_file(Path(pybullet_data.getDataPath()) / "kuka_iiwa" / "model.urdf")
+        kin = ArmKinematics(model, [j.name for j in model.movable()])
+        self.topics = FoxgloveTopics(self.w, kin, round(1 / (TF_RATE_HZ * H)))
+
+    def tick(self, k, joints, ee, ee_d, timing) -> None:  # noqa: ANN001
+        self.w.write(k, k * H, joints, ee, ee_d, timing[0], timing[1], timing[2], False)
+        self.topics.tick(k, joints[0], joints[2], ee, ee_d)
+
+
 class McapTick:
     """mcap.writer.Writer over the same unbuffered stream, same chunk size, LZ4."""
 
@@ -116,7 +137,11 @@ class McapTick:
         self.out.close()
 
 
-WRITERS = {"ffotsmc LogWriter": OursTick, "mcap.writer.Writer": McapTick}
+WRITERS = {
+    "ffotsmc LogWriter": OursTick,
+    "mcap.writer.Writer": McapTick,
+    "LogWriter + Foxglove": OursFoxgloveTick,
+}
 
 
 def run_once(cls, d: Path, data, tag: str) -> np.ndarray:  # noqa: ANN001
@@ -186,8 +211,11 @@ def main() -> None:
             print(
                 f"  {name:<20}{dt.mean():8.2f}{np.median(dt):8.2f}{np.percentile(dt, 99):8.2f}{dt.max():9.1f}"
             )
-        ours, theirs = (results[n].mean() for n in WRITERS)
+        ours, theirs, fox = (results[n].mean() for n in WRITERS)
         print(f"  difference (mcap - ours): {theirs - ours:+.2f} us per tick (rule: switch if <= +2.00)")
+        print(
+            f"  the Foxglove topics (/tf and the end-effector points at 50 Hz) add {fox - ours:+.2f} us per tick"
+        )
         # One chunk of the 7-joint arm with an end effector, in ticks (both topics).
         probe = d / "probe.mcap"
         w = OursTick(probe)

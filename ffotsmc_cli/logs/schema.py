@@ -300,38 +300,40 @@ class TFMessageEncoder:
     """tf2_msgs/msg/TFMessage in CDR for a fixed list of (parent, child) frames.
 
     Frame names never change within a run, so every string, count and padding
-    byte is laid out once; a message is then one stamp and seven float64 per
-    transform written into the template (``struct.pack_into``).
+    byte is laid out once; a message is then the stamps and the seven float64 of
+    each transform written into that template through two numpy views of it
+    (one scatter of all values, one of all stamps).
     """
 
     def __init__(self, frames: Sequence[tuple[str, str]]) -> None:
         t = _CdrTemplate()
         t.u32(len(frames))
-        self._slots = []
+        stamps, values = [], []
         for parent, child in frames:
-            st = t.stamp()
+            stamps.append(t.slots[t.stamp()][0])
             t.string(parent)
             t.string(child)
-            tr = t.slot("7d")  # translation x, y, z; rotation x, y, z, w (8-aligned, contiguous)
-            self._slots.append((t.slots[st], t.slots[tr]))
-        self._t = t
-        self.n = len(frames)
+            # translation x, y, z; rotation x, y, z, w: 8-aligned in the body, contiguous
+            values.append(t.slots[t.slot("7d")][0])
+        self._buf = t.buf
+        self.n = n = len(frames)
+        # The body starts at byte 4, so its 8-aligned float64 sit at 4 mod 8 in the buffer.
+        self._f64 = np.frombuffer(self._buf, dtype="<f8", count=(len(self._buf) - 4) // 8, offset=4)
+        self._u32 = np.frombuffer(self._buf, dtype="<u4", count=len(self._buf) // 4)
+        self._vidx = (np.array(values, dtype=np.intp)[:, None] - 4) // 8 + np.arange(7)
+        self._sidx = np.array(stamps, dtype=np.intp) // 4
+        self._values = np.empty((n, 7))
 
     def encode(self, stamp_ns: int, translation: Any, rotation: Any) -> bytes:
         """``translation`` (n, 3) m, ``rotation`` (n, 4) quaternions (x, y, z, w)."""
-        buf = self._t.buf
         sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
-        values = np.concatenate(
-            (
-                np.asarray(translation, dtype=np.float64).reshape(self.n, 3),
-                np.asarray(rotation).reshape(self.n, 4),
-            ),
-            axis=1,
-        ).tolist()
-        for ((so, ss), (vo, vs)), row in zip(self._slots, values, strict=True):
-            ss.pack_into(buf, so, sec, nsec)
-            vs.pack_into(buf, vo, *row)
-        return bytes(buf)
+        v = self._values
+        v[:, :3] = translation
+        v[:, 3:] = rotation
+        self._f64[self._vidx] = v
+        self._u32[self._sidx] = sec & 0xFFFFFFFF  # int32 sec, two's complement
+        self._u32[self._sidx + 1] = nsec
+        return bytes(self._buf)
 
 
 _TYPES = {"float64": "<f8", "uint64": "<u8", "uint8": "u1", "int32": "<i4", "float32": "<f4"}

@@ -204,12 +204,19 @@ class ArmKinematics:
         if self.ee_link not in model.links:
             raise UrdfError(f"URDF {model.name}: no link {self.ee_link!r} for the end effector")
         self.ee_offset = tuple(float(v) for v in end_effector_offset)
+        # Per driven joint, parent -> child at q: rotation q0 * (axis sin(q/2), cos(q/2)),
+        # which is linear in (sin, cos): A1 sin + A0 cos, with A1 = q0 * (axis, 0) and
+        # A0 = q0; translation xyz + (R0 axis) q for a prismatic joint, xyz otherwise.
+        q0 = np.array([j.quat for j in driven], dtype=np.float64).reshape(-1, 4)
+        axis = np.array([j.axis for j in driven], dtype=np.float64).reshape(-1, 3)
+        self._a0 = q0
+        self._a1 = quat_mul(q0, np.concatenate((axis, np.zeros((len(driven), 1))), axis=1))
         self._xyz = np.array([j.xyz for j in driven], dtype=np.float64).reshape(-1, 3)
-        self._q0 = np.array([j.quat for j in driven], dtype=np.float64).reshape(-1, 4)
-        self._axis = np.array([j.axis for j in driven], dtype=np.float64).reshape(-1, 3)
-        self._prismatic = np.array([j.type == "prismatic" for j in driven], dtype=bool)
-        self._any_prismatic = bool(self._prismatic.any())
-        self._r0 = np.array([quat_to_matrix(q) for q in self._q0]).reshape(-1, 3, 3)
+        prismatic = np.array([j.type == "prismatic" for j in driven], dtype=bool)
+        self._revolute = (~prismatic).astype(np.float64)
+        self._any_prismatic = bool(prismatic.any())
+        r0 = np.array([quat_to_matrix(q) for q in q0]).reshape(-1, 3, 3)
+        self._slide = np.einsum("nij,nj->ni", r0, axis) * prismatic[:, None]
         # Parent of each link, for walking from the end effector to the root.
         self._parent_joint = {j.child: j for j in model.joints}
 
@@ -235,16 +242,11 @@ class ArmKinematics:
 
     def joint_transforms(self, x: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Parent -> child translation (n, 3) and rotation (n, 4) of the driven joints at ``x``."""
-        half = 0.5 * np.where(self._prismatic, 0.0, x) if self._any_prismatic else 0.5 * x
-        s = np.sin(half)
-        qa = np.empty((len(x), 4))
-        qa[:, :3] = self._axis * s[:, None]
-        qa[:, 3] = np.cos(half)
-        rot = quat_mul(self._q0, qa)
+        half = 0.5 * x * self._revolute if self._any_prismatic else 0.5 * x
+        rot = self._a1 * np.sin(half)[:, None] + self._a0 * np.cos(half)[:, None]
         if not self._any_prismatic:
             return self._xyz, rot
-        shift = np.einsum("nij,nj->ni", self._r0, self._axis * np.where(self._prismatic, x, 0.0)[:, None])
-        return self._xyz + shift, rot
+        return self._xyz + self._slide * x[:, None], rot
 
     def link_pose(self, x: NDArray[np.float64], link: str) -> NDArray[np.float64]:
         """4x4 pose of ``link`` in the root frame at joint positions ``x``."""
