@@ -248,3 +248,30 @@ def test_tf_encoder_layout_against_the_decoder() -> None:
         v, q = tr.transform.translation, tr.transform.rotation
         assert np.array_equal([v.x, v.y, v.z], t[i]) and np.array_equal([q.x, q.y, q.z, q.w], r[i])
     assert not math.isnan(msg.transforms[0].transform.rotation.w)
+
+
+def test_the_foxglove_layout_plots_what_the_log_holds(arm_log: Path) -> None:
+    """docs/foxglove-layout.json: every plotted path names a topic of the log and a field its
+    decoded messages have; the 3D panel shows the URDF topic; one tab per joint of the iiwa."""
+    layout = json.loads((Path(__file__).parents[1] / "docs" / "foxglove-layout.json").read_text())
+    msgs = {topic: m[0][1] for topic, m in decoded(arm_log).items()}
+    panels = layout["configById"]
+    paths = [p["value"] for pid, c in panels.items() if pid.startswith("Plot!") for p in c["paths"]]
+    assert len(paths) > 7 * 6
+    for path in paths:
+        m = re.fullmatch(r"(/[\w/]+)\.([\w.]+)(?:\[(\d+)\])?", path)
+        assert m, path
+        topic, fields, index = m.groups()
+        obj = msgs[topic]
+        for name in fields.split("."):
+            obj = getattr(obj, name)
+        if index is not None:
+            assert int(index) < len(obj), path  # type: ignore[arg-type]
+    assert panels["3D!arm"]["topics"]["/robot_description"]["visible"]
+    assert [t["title"] for t in panels["Tab!joints"]["tabs"]] == [f"joint {j}" for j in range(1, 8)]
+
+    def leaves(node: object) -> list[str]:
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])  # type: ignore[index]
+
+    shown = leaves(layout["layout"]) + [p for t in panels["Tab!joints"]["tabs"] for p in leaves(t["layout"])]
+    assert sorted(shown) == sorted(panels) and len(set(shown)) == len(shown)  # every panel placed once
