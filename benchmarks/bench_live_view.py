@@ -243,7 +243,7 @@ def main() -> int:
                 print(f"  {name:<22}{us:8.1f}  ({us - base:+.1f})")
             rt = realtime(args.cycles, args.repeat, server, tmp)
             result["realtime"] = rt
-            print(f"real-time loop, emulated CAN iiwa, {args.cycles} cycles each, one process:")
+            print(f"real-time loop, emulated CAN iiwa, {args.cycles} cycles per run, one process:")
             print(
                 f"  {'':<14}{'jitter p50':>11}{'p99':>9}{'max':>10}{'missed':>8}  frames sent/dropped  load"
             )
