@@ -207,3 +207,75 @@ def test_bad_live_options_are_one_line_exit_2(tmp_path: Path) -> None:
         assert not (tmp_path / "never.mcap").exists()
     res = runner.invoke(app, ["compare", str(tmp_path / "a.mcap"), "--save", str(tmp_path / "x.rrd")])
     assert res.exit_code == 2 and "not logs" in res.stderr
+
+
+def test_foxglove_serves_the_live_ticks_on_127_0_0_1(tmp_path: Path) -> None:
+    """--foxglove: a client speaking the Foxglove SDK's WebSocket protocol (``foxglove.sdk.v1``,
+    with the websockets library, on 127.0.0.1) subscribes while the real-time run goes on; what it receives decodes with the generic
+    ROS 2 decoder from the advertised schema and equals the logged ticks."""
+    import struct
+
+    from mcap.records import Schema
+    from mcap_ros2.decoder import DecoderFactory
+    from websockets.sync.client import connect
+
+    port = free_port()
+    cfg = write_config(tmp_path, can_config(duration_s=3.0, emulate='in_process = true\nclock = "sync"'))
+    log = tmp_path / "fox.mcap"
+    got: dict[str, object] = {"messages": []}
+
+    def client() -> None:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                ws = connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], open_timeout=2)
+                break
+            except OSError:
+                time.sleep(0.05)
+        else:
+            return
+        with ws:
+            channels: dict[int, dict] = {}
+            try:
+                while True:
+                    msg = ws.recv(timeout=20)
+                    if isinstance(msg, str):
+                        op = json.loads(msg)
+                        if op["op"] == "advertise":
+                            for ch in op["channels"]:
+                                channels[ch["id"]] = ch
+                                if ch["topic"] == "/ffotsmc/tick":
+                                    got["channel"] = ch
+                                    sub = {"id": 7, "channelId": ch["id"]}
+                                    ws.send(json.dumps({"op": "subscribe", "subscriptions": [sub]}))
+                    elif msg[0] == 0x01:
+                        sub_id, stamp = struct.unpack_from("<IQ", msg, 1)
+                        got["messages"].append((sub_id, stamp, bytes(msg[13:])))  # type: ignore[union-attr]
+            except Exception:  # noqa: BLE001 - the server closed at the end of the run
+                pass
+
+    th = threading.Thread(target=client, daemon=True)
+    th.start()
+    res = runner.invoke(
+        app, ["run", str(cfg), "--log", str(log), "-q", "--foxglove", "--foxglove-port", str(port)]
+    )
+    th.join(timeout=60)
+    assert res.exit_code == 0, res.stderr
+    assert f"ws://127.0.0.1:{port}" in res.stdout
+    ch = got["channel"]
+    assert ch["encoding"] == "cdr" and ch["schemaEncoding"] == "ros2msg"  # type: ignore[index]
+    schema = Schema(id=1, name=ch["schemaName"], encoding="ros2msg", data=ch["schema"].encode())  # type: ignore[index]
+    decode = DecoderFactory().decoder_for("cdr", schema)
+    assert decode is not None
+    msgs = [decode(payload) for sub_id, _ts, payload in got["messages"] if sub_id == 7]  # type: ignore[union-attr]
+    run = read_log(log)
+    assert len(msgs) > 20  # subscribed during the run: at least its last seconds
+    row = {int(k): i for i, k in enumerate(run.data["k"])}
+    for m in msgs:
+        i = row[m.k]
+        assert list(m.x) == list(run.data["x"][i]) and list(m.tau) == list(run.data["tau"][i])
+        assert list(m.x_d) == list(run.data["x_d"][i]) and m.period_s == run.data["period_s"][i]
+    assert all(m.k % 10 == 0 for m in msgs)
+    # The server went with the run: nothing listens on the port any more.
+    with socket.socket() as s:
+        assert s.connect_ex(("127.0.0.1", port)) != 0

@@ -75,8 +75,10 @@ def run(
     view_rate: float = _view.LIVE_RATE,
     grpc_port: int = _view.LIVE_GRPC_PORT,
     web_port: int = _view.LIVE_WEB_PORT,
+    foxglove: bool = _view.LIVE_FOXGLOVE,
+    foxglove_port: int = _view.LIVE_FOXGLOVE_PORT,
 ) -> None:
-    """Run one experiment and record every tick to an MCAP file (and watch it live in Rerun)."""
+    """Run one experiment and record every tick to an MCAP file (and watch it live: Rerun, Foxglove)."""
     from ffotsmc_cli.config import ConfigError
     from ffotsmc_cli.control.controller import canonical_variant
     from ffotsmc_cli.run import run_experiment
@@ -92,7 +94,9 @@ def run(
         if exp.plant.type != "pybullet":
             raise _fail('--gui: only for plant.type = "pybullet"')
         exp = exp.model_copy(update={"plant": exp.plant.model_copy(update={"gui": True})})
-    live = _view.live_setup(spawn, connect, serve, save, view_rate, grpc_port, web_port)
+    live = _view.live_setup(
+        spawn, connect, serve, save, view_rate, grpc_port, web_port, foxglove, foxglove_port
+    )
     try:
         res = run_experiment(
             exp,

@@ -153,6 +153,10 @@ LIVE_SAVE = typer.Option(
     None, "--save", help="Record the live view to this .rrd file (compare: one per variant)."
 )
 LIVE_RATE = typer.Option(50.0, "--view-rate", help="Live view: ticks sent per second (Hz).")
+LIVE_FOXGLOVE = typer.Option(
+    False, "--foxglove", help="Watch live in Foxglove: a WebSocket server on 127.0.0.1 (run only)."
+)
+LIVE_FOXGLOVE_PORT = typer.Option(8765, "--foxglove-port", help="--foxglove: port of the WebSocket server.")
 LIVE_GRPC_PORT = typer.Option(9876, "--grpc-port", help="--serve/--spawn: gRPC port of the viewer.")
 LIVE_WEB_PORT = typer.Option(9090, "--web-port", help="--serve: HTTP port of the web viewer.")
 
@@ -182,6 +186,8 @@ def live_setup(
     rate_hz: float,
     grpc_port: int,
     web_port: int,
+    foxglove: bool = False,
+    foxglove_port: int = 8765,
 ) -> LiveSetup:
     """Check the live-view options and start what they ask for (a viewer, a web server)
     before the run; one ``error:`` line and exit 2 for a bad one. The server is stopped
@@ -198,8 +204,14 @@ def live_setup(
         rerun_executable,
     )
 
-    if not (spawn or connect is not None or serve or save is not None):
+    if not (spawn or connect is not None or serve or save is not None or foxglove):
         return LiveSetup(None, None)
+    if foxglove:
+        import socket
+
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", foxglove_port)) == 0:
+                raise _fail(f"--foxglove-port: port {foxglove_port} on 127.0.0.1 is already in use")
     if save is not None and save.suffix != ".rrd":
         raise _fail(f"--save: expected a .rrd file name, got {save}")
     if not rate_hz > 0:
@@ -225,10 +237,22 @@ def live_setup(
         if spawn:
             import rerun as rr
 
-            rr.spawn(port=grpc_port, connect=False, executable_path=rerun_executable())
+            # A recording to ask with: rr.spawn does nothing where no recording is enabled.
+            rec = rr.RecordingStream("ffotsmc")
+            rr.spawn(port=grpc_port, connect=False, executable_path=rerun_executable(), recording=rec)
             urls.append(f"rerun+http://127.0.0.1:{grpc_port}/proxy")
     except ReplayError as exc:
         if server is not None:
             server.stop()
         raise _fail(str(exc)) from None
-    return LiveSetup(LiveViewSpec(connect=tuple(dict.fromkeys(urls)), save=save, rate_hz=rate_hz), server)
+    if foxglove:
+        typer.echo(
+            f"foxglove: ws://127.0.0.1:{foxglove_port} (Foxglove: Open connection, Foxglove WebSocket)"
+        )
+    spec = LiveViewSpec(
+        connect=tuple(dict.fromkeys(urls)),
+        save=save,
+        rate_hz=rate_hz,
+        foxglove_port=foxglove_port if foxglove else None,
+    )
+    return LiveSetup(spec, server)

@@ -6,7 +6,8 @@ smoothly, and a 2 ms loop pays for one tick in ten) and writes it as one
 fixed-size row of float64 into a pipe to a child process
 (``viewer/live_sender.py``), which sends batches of rows to the sinks as columns
 under the replay's entities and blueprint (``rerun_layout.py``): viewers or
-servers over gRPC, and/or an .rrd file.
+servers over gRPC, and/or an .rrd file; and/or serves them to Foxglove on a
+WebSocket bound to 127.0.0.1 (``foxglove_live.py``).
 
 The pipe is the bounded queue (1 MiB where Linux allows, else 64 KiB: seconds
 of rows). Its write end is non-blocking, and a row is smaller than ``PIPE_BUF``,
@@ -45,6 +46,8 @@ from numpy.typing import NDArray
 
 from ffotsmc_cli.viewer.live_sender import row_fields
 
+#: What the sender needs of the run's metadata for the 3D arm and /tf.
+_URDF_KEYS = ("urdf", "urdf_joint_names", "end_effector_link", "end_effector_offset_m")
 #: How long the view waits for its sender to start (s).
 READY_TIMEOUT_S = 60.0
 #: Linux's fcntl to resize a pipe (fcntl.F_SETPIPE_SZ where the module has it).
@@ -56,12 +59,15 @@ class LiveViewSpec:
     """Where a run's live view goes (picklable: ``compare`` hands it to its worker processes).
 
     ``connect``: gRPC URLs of viewers or servers (a spawned viewer and ``--serve``
-    become URLs before the run); ``save``: an .rrd file.
+    become URLs before the run); ``save``: an .rrd file; ``foxglove_port``: a
+    Foxglove WebSocket server on 127.0.0.1.
     """
 
     connect: tuple[str, ...] = ()
     save: Path | None = None
     rate_hz: float = 50.0
+    #: Serve the live signals to Foxglove on ws://127.0.0.1:PORT (``foxglove_live.py``).
+    foxglove_port: int | None = None
     close_timeout_s: float = 5.0
 
     def for_variant(self, variant: str) -> LiveViewSpec:
@@ -140,9 +146,10 @@ class LiveView:
             "h": h,
             "wall_clock": wall_clock,
             "has_ee": ref_ee is not None,
-            "metadata": {k: metadata[k] for k in ("urdf", "urdf_joint_names") if metadata.get(k)},
+            "metadata": {k: metadata[k] for k in _URDF_KEYS if metadata.get(k)},
             "connect": list(spec.connect),
             "save": str(spec.save) if spec.save is not None else "",
+            "foxglove_port": spec.foxglove_port,
             "rate_hz": self.stats.rate_hz,
             "every": self.every,
             "close_timeout_s": spec.close_timeout_s,

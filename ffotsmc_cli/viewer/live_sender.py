@@ -10,8 +10,10 @@ Started by :class:`ffotsmc_cli.viewer.live.LiveView` as
 
 It answers ``ready`` on stdout once its sinks are open (the run starts then).
 
-Every :data:`BATCH_S` it takes what has arrived and sends it as columns under the
-replay's entities and blueprint (``rerun_layout.py``). End of stdin ends the
+Every :data:`BATCH_S` it takes what has arrived and sends it to its outputs:
+Rerun (gRPC and/or an .rrd file) as columns under the replay's entities and
+blueprint (``rerun_layout.py``), and, with ``--foxglove``, a Foxglove WebSocket
+server on 127.0.0.1 (``foxglove_live.py``). End of stdin ends the
 view: the last batch, a bounded flush, and one JSON line of statistics on stdout.
 A sink that fails (a viewer closed mid-run) is counted, never raised: the run
 does not depend on this process at all.
@@ -72,20 +74,23 @@ def _read_line(fd: int) -> bytes:
     return bytes(out)
 
 
-class Sender:
-    """The Rerun side of the view (module docstring)."""
+def _cols(rows: np.ndarray, slices: dict[str, slice], h: float) -> tuple[np.ndarray, np.ndarray, dict]:
+    k = rows[:, 0].astype(np.int64)
+    cols = {name: rows[:, s] for name, s in slices.items()}
+    for name in ("period_s", "compute_s", "feedback_age_s"):
+        cols[name] = cols[name][:, 0]
+    return k * h, k, cols
 
-    def __init__(self, cfg: dict[str, Any], ref_ee: np.ndarray | None) -> None:
+
+class RerunOutput:
+    """The Rerun sinks: gRPC viewers or servers and/or an .rrd file."""
+
+    def __init__(self, cfg: dict[str, Any], ref_ee: np.ndarray | None, notes: list[str]) -> None:
         import rerun as rr
 
         from ffotsmc_cli.viewer import rerun_layout as L
 
         self.L = L
-        self.cfg = cfg
-        self.n = n = int(cfg["n_joints"])
-        self.h = float(cfg["h"])
-        self.stats: dict[str, Any] = {"frames_sent": 0, "send_errors": 0, "error": "", "notes": []}
-        notes = self.stats["notes"]
         meta = cfg.get("metadata", {})
         tree = L.load_urdf_tree(Path(meta["urdf"]), notes) if meta.get("urdf") else None
         self.layout = L.Layout(
@@ -96,12 +101,6 @@ class Sender:
             robot_root=f"/robot/{tree.name}" if tree is not None else None,
             root_frame=tree.root_link().name if tree is not None else None,
         )
-        self.slices: dict[str, slice] = {}
-        at = 0
-        for name, width in row_fields(n):
-            self.slices[name] = slice(at, at + width)
-            at += width
-        self.width = at
         rec = rr.RecordingStream("ffotsmc")
         sinks: list[Any] = [rr.GrpcSink(url) for url in cfg["connect"]]
         if cfg.get("save"):
@@ -120,25 +119,55 @@ class Sender:
         rec.log("/run/info", rr.TextDocument(info, media_type="text/plain"), static=True)
         self.rec = rec
 
+    def send(self, t: np.ndarray, k: np.ndarray, cols: dict[str, np.ndarray]) -> None:
+        L, rec = self.L, self.rec
+        L.send_signals(rec, self.layout, t, k, cols)
+        if self.pairs:
+            L.send_robot(rec, self.pairs, t, k, cols["x"])
+        if self.layout.has_ee:
+            L.send_end_effector(rec, t, k, cols)
+
+    def close(self, timeout_s: float) -> None:
+        try:
+            self.rec.flush(timeout_sec=timeout_s)
+        finally:
+            with contextlib.suppress(Exception):
+                self.rec.disconnect()
+
+
+class Sender:
+    """Rows in, the outputs the view asked for (module docstring)."""
+
+    def __init__(self, cfg: dict[str, Any], ref_ee: np.ndarray | None) -> None:
+        self.h = float(cfg["h"])
+        self.stats: dict[str, Any] = {"frames_sent": 0, "send_errors": 0, "error": "", "notes": []}
+        self.slices: dict[str, slice] = {}
+        at = 0
+        for name, width in row_fields(int(cfg["n_joints"])):
+            self.slices[name] = slice(at, at + width)
+            at += width
+        self.width = at
+        self.outputs: list[Any] = []
+        if cfg["connect"] or cfg.get("save"):
+            self.outputs.append(RerunOutput(cfg, ref_ee, self.stats["notes"]))
+        if cfg.get("foxglove_port"):
+            from ffotsmc_cli.viewer.foxglove_live import FoxgloveOutput
+
+            self.outputs.append(FoxgloveOutput(cfg, ref_ee))
+
     def send(self, rows: np.ndarray) -> None:
         if not len(rows):
             return
-        try:
-            sl = self.slices
-            k = rows[:, 0].astype(np.int64)
-            t = k * self.h
-            cols = {name: rows[:, s] for name, s in sl.items()}
-            for name in ("period_s", "compute_s", "feedback_age_s"):
-                cols[name] = cols[name][:, 0]
-            L, rec = self.L, self.rec
-            L.send_signals(rec, self.layout, t, k, cols)
-            if self.pairs:
-                L.send_robot(rec, self.pairs, t, k, cols["x"])
-            if self.layout.has_ee:
-                L.send_end_effector(rec, t, k, cols)
+        t, k, cols = _cols(rows, self.slices, self.h)
+        ok = False
+        for out in self.outputs:
+            try:
+                out.send(t, k, cols)
+                ok = True
+            except Exception as exc:  # noqa: BLE001 - a sink's failure is counted, never fatal
+                self._error(exc)
+        if ok:
             self.stats["frames_sent"] += len(rows)
-        except Exception as exc:  # noqa: BLE001 - a sink's failure is counted, never fatal
-            self._error(exc)
 
     def _error(self, exc: BaseException) -> None:
         self.stats["send_errors"] += 1
@@ -146,12 +175,11 @@ class Sender:
             self.stats["error"] = _first_line(exc)
 
     def close(self, timeout_s: float) -> None:
-        try:
-            self.rec.flush(timeout_sec=timeout_s)
-        except Exception as exc:  # noqa: BLE001 - a viewer that went away
-            self._error(exc)
-        with contextlib.suppress(Exception):
-            self.rec.disconnect()
+        for out in self.outputs:
+            try:
+                out.close(timeout_s)
+            except Exception as exc:  # noqa: BLE001 - a viewer that went away
+                self._error(exc)
 
 
 def main() -> int:
