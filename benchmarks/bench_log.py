@@ -214,7 +214,8 @@ def main() -> None:
         ours, theirs, fox = (results[n].mean() for n in WRITERS)
         print(f"  difference (mcap - ours): {theirs - ours:+.2f} us per tick (rule: switch if <= +2.00)")
         print(
-            f"  the Foxglove topics (/tf and the end-effector points at 50 Hz) add {fox - ours:+.2f} us per tick"
+            f"  the Foxglove topics (/tf and the end-effector points at 50 Hz) add "
+            f"{fox - ours:+.2f} us per tick"
         )
         # One chunk of the 7-joint arm with an end effector, in ticks (both topics).
         probe = d / "probe.mcap"

@@ -211,8 +211,9 @@ def test_bad_live_options_are_one_line_exit_2(tmp_path: Path) -> None:
 
 def test_foxglove_serves_the_live_ticks_on_127_0_0_1(tmp_path: Path) -> None:
     """--foxglove: a client speaking the Foxglove SDK's WebSocket protocol (``foxglove.sdk.v1``,
-    with the websockets library, on 127.0.0.1) subscribes while the real-time run goes on; what it receives decodes with the generic
-    ROS 2 decoder from the advertised schema and equals the logged ticks."""
+    with the websockets library, on 127.0.0.1) subscribes while the real-time run goes on;
+    what it receives decodes with the generic ROS 2 decoder from the advertised schema and
+    equals the logged ticks."""
     import struct
 
     from mcap.records import Schema
