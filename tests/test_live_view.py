@@ -280,3 +280,49 @@ def test_foxglove_serves_the_live_ticks_on_127_0_0_1(tmp_path: Path) -> None:
     # The server went with the run: nothing listens on the port any more.
     with socket.socket() as s:
         assert s.connect_ex(("127.0.0.1", port)) != 0
+
+
+def test_ctrl_c_to_the_process_group_ends_the_run_and_the_view_in_order(tmp_path: Path) -> None:
+    """Ctrl-C reaches the run and its sender process alike (one process group): the run
+    stops as interrupted, and the sender still sends what was queued and reports it."""
+    import os
+    import signal
+    import sys
+
+    cfg = write_config(tmp_path, can_config(duration_s=30.0))
+    log, rrd = tmp_path / "int.mcap", tmp_path / "int.rrd"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "ffotsmc_cli.cli",
+            "run",
+            str(cfg),
+            "--log",
+            str(log),
+            "-q",
+            "--save",
+            str(rrd),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and (not log.exists() or log.stat().st_size < 60_000):
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.05)
+        os.killpg(proc.pid, signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, (out, err)
+    run = read_log(log)
+    assert run.status == "interrupted"
+    view = json.loads(run.end["live_view"])
+    assert view["frames_dropped"] == 0 and view["send_errors"] == 0
+    assert view["frames_sent"] == pytest.approx(run.samples / 10, abs=1)
+    assert chunk_rows(rrd)["/timing/period"] == view["frames_sent"] + 1

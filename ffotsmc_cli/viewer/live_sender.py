@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -186,6 +187,13 @@ def main() -> int:
     # Whatever the parent runs at, the sender runs at normal priority.
     with contextlib.suppress(AttributeError, OSError):
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    # Ctrl-C reaches the whole process group: the run ends on it and then closes the
+    # pipe, and the sender sends what it still has; it must not die first.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # stdout is the answer channel (``ready``, the statistics); whatever a library
+    # prints there goes to stderr instead.
+    answer = os.fdopen(os.dup(sys.stdout.fileno()), "w")
+    os.dup2(sys.stderr.fileno(), sys.stdout.fileno())
     fd = sys.stdin.fileno()
     cfg = json.loads(_read_line(fd) or b"null")
     if not isinstance(cfg, dict):
@@ -195,8 +203,8 @@ def main() -> int:
     if n_ref:
         ref = np.frombuffer(_read_exact(fd, 24 * n_ref), dtype="<f8").reshape(-1, 3)
     sender = Sender(cfg, ref)
-    sys.stdout.write("ready\n")  # the view waits for this before the run starts
-    sys.stdout.flush()
+    answer.write("ready\n")  # the view waits for this before the run starts
+    answer.flush()
     row_bytes = 8 * sender.width
     os.set_blocking(fd, False)
     pending = bytearray()
@@ -221,8 +229,8 @@ def main() -> int:
     stats = sender.stats
     if not stats["error"]:
         del stats["error"]
-    sys.stdout.write(json.dumps(stats) + "\n")
-    sys.stdout.flush()
+    answer.write(json.dumps(stats) + "\n")
+    answer.flush()
     return 0
 
 
