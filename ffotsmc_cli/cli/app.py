@@ -98,7 +98,8 @@ def run(
         spawn, connect, serve, save, view_rate, grpc_port, web_port, foxglove, foxglove_port
     )
     try:
-        res = run_experiment(
+        res = live.call(
+            run_experiment,
             exp,
             text,
             variant=variant,
@@ -107,7 +108,6 @@ def run(
             progress=None if not quiet else False,
             config_label=str(path),
             overwrite=force,
-            view=live.spec,
         )
     except ConfigError as exc:
         raise _fail(_with_path(path, exc)) from None
@@ -174,8 +174,8 @@ def compare(
         names = _variants_arg(variants)
         live = _view.live_setup(spawn, connect, serve, save, view_rate, grpc_port, web_port)
         try:
-            results = run_variants(
-                exp, text, names, log_dir=log_dir, jobs=jobs, config_label=str(path), view=live.spec
+            results = live.call(
+                run_variants, exp, text, names, log_dir=log_dir, jobs=jobs, config_label=str(path)
             )
         except ConfigError as exc:
             raise _fail(_with_path(path, exc)) from None

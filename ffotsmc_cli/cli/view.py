@@ -177,6 +177,14 @@ class LiveSetup:
         if self.server is not None:
             self.server.stop()
 
+    def call(self, fn, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN201
+        """``fn(*args, view=spec, **kwargs)``; the web server is stopped if it raises."""
+        try:
+            return fn(*args, view=self.spec, **kwargs)
+        except BaseException:
+            self.stop()
+            raise
+
 
 def live_setup(
     spawn: bool,
@@ -190,10 +198,9 @@ def live_setup(
     foxglove_port: int = 8765,
 ) -> LiveSetup:
     """Check the live-view options and start what they ask for (a viewer, a web server)
-    before the run; one ``error:`` line and exit 2 for a bad one. The server is stopped
-    when the command ends, however it ends."""
-    import click
-
+    before the run; one ``error:`` line and exit 2 for a bad one. Run through
+    :meth:`LiveSetup.call`, so that the server stops if the run raises; it also dies
+    with this process (``LocalWebServer``)."""
     from ffotsmc_cli.viewer.live import LiveViewSpec
     from ffotsmc_cli.viewer.replay import (
         LocalWebServer,
@@ -232,7 +239,6 @@ def live_setup(
         if serve:
             server = LocalWebServer(grpc_port, web_port)
             server.start()
-            click.get_current_context().call_on_close(server.stop)
             urls.append(server.grpc_url)
         if spawn:
             import rerun as rr
