@@ -128,7 +128,11 @@ class Plant(abc.ABC):
         return None
 
     def log_metadata(self) -> dict[str, str]:
-        """Extra metadata for the run's log (e.g. the URDF, for the 3D replay)."""
+        """Extra metadata for the run's log. A plant whose joints follow a URDF says so here:
+        ``urdf`` (its path) and ``urdf_joint_names`` (JSON, the URDF joints of the columns),
+        optionally ``end_effector_link`` and ``end_effector_offset_m``; the log then gets
+        /robot_description and /tf, and the replay and live view the 3D arm
+        (``viewer/foxglove_topics.py``)."""
         return {}
 
     def __enter__(self) -> Plant:
