@@ -209,77 +209,146 @@ def test_bad_live_options_are_one_line_exit_2(tmp_path: Path) -> None:
     assert res.exit_code == 2 and "not logs" in res.stderr
 
 
-def test_foxglove_serves_the_live_ticks_on_127_0_0_1(tmp_path: Path) -> None:
-    """--foxglove: a client speaking the Foxglove SDK's WebSocket protocol (``foxglove.sdk.v1``,
-    with the websockets library, on 127.0.0.1) subscribes while the real-time run goes on;
-    what it receives decodes with the generic ROS 2 decoder from the advertised schema and
-    equals the logged ticks."""
-    import struct
+class FoxgloveClient:
+    """A client of the Foxglove SDK's WebSocket protocol (``foxglove.sdk.v1``), written with
+    the websockets library: connects to 127.0.0.1 (retrying until the server is up),
+    subscribes to every channel advertised, and keeps each message in a thread."""
 
-    from mcap.records import Schema
-    from mcap_ros2.decoder import DecoderFactory
-    from websockets.sync.client import connect
+    def __init__(self, port: int) -> None:
+        self.port = port
+        self.channels: dict[int, dict] = {}
+        self.messages: list[tuple[int, int, bytes]] = []  # (channel id, log time, payload)
+        self.subscribed = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
 
-    port = free_port()
-    cfg = write_config(tmp_path, can_config(duration_s=3.0, emulate='in_process = true\nclock = "sync"'))
-    log = tmp_path / "fox.mcap"
-    got: dict[str, object] = {"messages": []}
+    def _run(self) -> None:
+        import struct
 
-    def client() -> None:
+        from websockets.sync.client import connect
+
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             try:
-                ws = connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], open_timeout=2)
+                ws = connect(f"ws://127.0.0.1:{self.port}", subprotocols=["foxglove.sdk.v1"], open_timeout=2)
                 break
             except OSError:
                 time.sleep(0.05)
         else:
             return
         with ws:
-            channels: dict[int, dict] = {}
             try:
                 while True:
                     msg = ws.recv(timeout=20)
                     if isinstance(msg, str):
                         op = json.loads(msg)
                         if op["op"] == "advertise":
+                            subs = []
                             for ch in op["channels"]:
-                                channels[ch["id"]] = ch
-                                if ch["topic"] == "/ffotsmc/tick":
-                                    got["channel"] = ch
-                                    sub = {"id": 7, "channelId": ch["id"]}
-                                    ws.send(json.dumps({"op": "subscribe", "subscriptions": [sub]}))
-                    elif msg[0] == 0x01:
+                                self.channels[ch["id"]] = ch
+                                subs.append({"id": ch["id"], "channelId": ch["id"]})
+                            ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                            self.subscribed.set()
+                    elif msg[0] == 0x01:  # message data: opcode, subscription id, log time, payload
                         sub_id, stamp = struct.unpack_from("<IQ", msg, 1)
-                        got["messages"].append((sub_id, stamp, bytes(msg[13:])))  # type: ignore[union-attr]
-            except Exception:  # noqa: BLE001 - the server closed at the end of the run
+                        self.messages.append((sub_id, stamp, bytes(msg[13:])))
+            except Exception:  # noqa: BLE001, S110 - the server closed: the run is over
                 pass
 
-    th = threading.Thread(target=client, daemon=True)
-    th.start()
+    def decoded(self, topic: str) -> list[object]:
+        """The messages of ``topic``, decoded by the generic ROS 2 decoder from the advertised schema."""
+        from mcap.records import Schema
+        from mcap_ros2.decoder import DecoderFactory
+
+        ((cid, ch),) = [(i, c) for i, c in self.channels.items() if c["topic"] == topic]
+        assert ch["encoding"] == "cdr" and ch["schemaEncoding"] == "ros2msg"
+        schema = Schema(id=1, name=ch["schemaName"], encoding="ros2msg", data=ch["schema"].encode())
+        decode = DecoderFactory().decoder_for("cdr", schema)
+        assert decode is not None
+        return [decode(payload) for sub, _ts, payload in self.messages if sub == cid]
+
+
+def test_foxglove_serves_the_live_ticks_on_127_0_0_1(tmp_path: Path) -> None:
+    """--foxglove: a Foxglove WebSocket client subscribes while the real-time run goes on;
+    what it receives decodes with the generic ROS 2 decoder from the advertised schema and
+    equals the logged ticks; the server goes with the run."""
+    port = free_port()
+    cfg = write_config(tmp_path, can_config(duration_s=3.0, emulate='in_process = true\nclock = "sync"'))
+    log = tmp_path / "fox.mcap"
+    client = FoxgloveClient(port)
     res = runner.invoke(
         app, ["run", str(cfg), "--log", str(log), "-q", "--foxglove", "--foxglove-port", str(port)]
     )
-    th.join(timeout=60)
+    client.thread.join(timeout=60)
     assert res.exit_code == 0, res.stderr
     assert f"ws://127.0.0.1:{port}" in res.stdout
-    ch = got["channel"]
-    assert ch["encoding"] == "cdr" and ch["schemaEncoding"] == "ros2msg"  # type: ignore[index]
-    schema = Schema(id=1, name=ch["schemaName"], encoding="ros2msg", data=ch["schema"].encode())  # type: ignore[index]
-    decode = DecoderFactory().decoder_for("cdr", schema)
-    assert decode is not None
-    msgs = [decode(payload) for sub_id, _ts, payload in got["messages"] if sub_id == 7]  # type: ignore[union-attr]
+    msgs = client.decoded("/ffotsmc/tick")
     run = read_log(log)
     assert len(msgs) > 20  # subscribed during the run: at least its last seconds
     row = {int(k): i for i, k in enumerate(run.data["k"])}
     for m in msgs:
-        i = row[m.k]
-        assert list(m.x) == list(run.data["x"][i]) and list(m.tau) == list(run.data["tau"][i])
-        assert list(m.x_d) == list(run.data["x_d"][i]) and m.period_s == run.data["period_s"][i]
-    assert all(m.k % 10 == 0 for m in msgs)
+        i = row[m.k]  # type: ignore[attr-defined]
+        assert list(m.x) == list(run.data["x"][i]) and list(m.tau) == list(run.data["tau"][i])  # type: ignore[attr-defined]
+        assert list(m.x_d) == list(run.data["x_d"][i]) and m.period_s == run.data["period_s"][i]  # type: ignore[attr-defined]
+    assert all(m.k % 10 == 0 for m in msgs)  # type: ignore[attr-defined]
     # The server went with the run: nothing listens on the port any more.
     with socket.socket() as s:
         assert s.connect_ex(("127.0.0.1", port)) != 0
+
+
+def test_foxglove_live_arm_topics_pose_the_urdf(tmp_path: Path) -> None:
+    """The sender's Foxglove output for an arm with a URDF (the iiwa), driven directly with
+    rows: /robot_description, /tf_static and /tf reach a client, and the chain of the
+    received transforms equals the URDF's forward kinematics of the x that was sent."""
+    import numpy as np
+    import pybullet_data
+
+    from ffotsmc_cli.viewer.foxglove_live import FoxgloveOutput
+    from ffotsmc_cli.viewer.urdf_kinematics import ArmKinematics, UrdfModel
+    from test_foxglove import compose, edges_of
+
+    urdf = Path(pybullet_data.getDataPath()) / "kuka_iiwa" / "model.urdf"
+    names = [f"lbr_iiwa_joint_{j}" for j in range(1, 8)]
+    port = free_port()
+    cfg = {
+        "name": "t", "variant": "FFOTSMCSPO", "n_joints": 7, "joint_names": names, "has_ee": False,
+        "foxglove_port": port, "metadata": {"urdf": str(urdf), "urdf_joint_names": json.dumps(names)},
+    }  # fmt: skip
+    out = FoxgloveOutput(cfg, None)
+    try:
+        client = FoxgloveClient(port)
+        assert client.subscribed.wait(30)
+        rng = np.random.default_rng(3)
+        x = rng.uniform(-1, 1, (5, 7))
+        k = np.arange(5) * 10
+        nan = np.full((5, 3), np.nan)
+        cols = {f: x for f in ("x", "x_d", "e", "s", "psi_hat", "tau")}
+        cols.update(ee=nan, ee_d=nan, period_s=np.full(5, 0.002), compute_s=np.zeros(5))
+        cols["feedback_age_s"] = np.zeros(5)
+        # Sent again until the subscription has reached the server and the client has them.
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and len(client.decoded("/tf")) < 5:
+            out.send(k * 0.002, k, cols)
+            time.sleep(0.2)
+    finally:
+        out.close(1.0)
+    client.thread.join(timeout=30)
+    tf = client.decoded("/tf")
+    static = edges_of(client.decoded("/tf_static")[0])
+    assert "<robot" in client.decoded("/robot_description")[0].data  # type: ignore[attr-defined]
+    kin = ArmKinematics(UrdfModel.from_file(urdf), names)
+    assert out.t0_ns is not None and len(tf) >= 5
+    for msg in tf:
+        st = msg.transforms[0].header.stamp  # type: ignore[attr-defined]
+        i = round((st.sec * 10**9 + st.nanosec - out.t0_ns) / 0.02e9)  # which row: every 10th tick
+        pose = compose({**static, **edges_of(msg)}, "lbr_iiwa_link_0", "ffotsmc_end_effector")
+        assert np.abs(pose[:3, 3] - kin.end_effector(x[i])).max() < 1e-12
+    actual = client.decoded("/end_effector/actual")
+    assert len(actual) == len(tf)
+    for p in actual:
+        st = p.header.stamp  # type: ignore[attr-defined]
+        i = round((st.sec * 10**9 + st.nanosec - out.t0_ns) / 0.02e9)
+        assert np.allclose((p.point.x, p.point.y, p.point.z), kin.end_effector(x[i]), atol=1e-12)  # type: ignore[attr-defined]
 
 
 def test_ctrl_c_to_the_process_group_ends_the_run_and_the_view_in_order(tmp_path: Path) -> None:
