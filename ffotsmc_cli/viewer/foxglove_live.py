@@ -26,24 +26,10 @@ import numpy as np
 
 from ffotsmc_cli.logs.schema import (
     CDR_LE_HEADER,
-    EE_ACTUAL_TOPIC,
-    EE_DESIRED_TOPIC,
     EE_SIGNALS,
-    POINT_STAMPED_MSGDEF,
-    POINT_STAMPED_SCHEMA,
-    ROBOT_DESCRIPTION_TOPIC,
-    STRING_MSGDEF,
-    STRING_SCHEMA,
-    TF_MSGDEF,
-    TF_SCHEMA,
-    TF_STATIC_TOPIC,
-    TF_TOPIC,
+    JOINT_SIGNALS,
     TICK_TOPIC,
     TIMING_SIGNALS,
-    JOINT_SIGNALS,
-    PointStampedEncoder,
-    TFMessageEncoder,
-    encode_string,
     schema_dtype,
 )
 
@@ -74,7 +60,7 @@ class FoxgloveOutput:
     def __init__(self, cfg: dict[str, Any], ref_ee: np.ndarray | None) -> None:
         import foxglove
 
-        from ffotsmc_cli.viewer.foxglove_topics import description_text, kinematics_from_metadata
+        from ffotsmc_cli.viewer.foxglove_topics import ARM_TOPICS, ArmMessages, kinematics_from_metadata
 
         self._fg = foxglove
         self.ctx = ctx = foxglove.Context()
@@ -84,26 +70,14 @@ class FoxgloveOutput:
             port=int(cfg["foxglove_port"]),
             context=ctx,
         )
-        n, self.has_ee = int(cfg["n_joints"]), bool(cfg["has_ee"])
-        text = live_tick_schema(n, self.has_ee)
+        text = live_tick_schema(int(cfg["n_joints"]), bool(cfg["has_ee"]))
         self.dtype = schema_dtype(text)
         self.tick = self._channel(TICK_TOPIC, LIVE_TICK_SCHEMA, text)
-        self.kin = kinematics_from_metadata(cfg.get("metadata", {}), list(cfg["joint_names"]))
+        kin = kinematics_from_metadata(cfg.get("metadata", {}), list(cfg["joint_names"]))
+        self.arm = None if kin is None else ArmMessages(kin)
+        self.arm_channels = [] if kin is None else [self._channel(*topic) for topic in ARM_TOPICS]
         self.t0_ns: int | None = None
-        self._latched: list[tuple[Any, bytes]] = []
         self._latched_at = -np.inf
-        if self.kin is not None:
-            static = self.kin.static_transforms()
-            enc = TFMessageEncoder([(p, c) for p, c, _t, _r in static])
-            self._static = (enc, [t for *_x, t, _r in static], [r for *_x, r in static])
-            self._desc = encode_string(description_text(self.kin.model))
-            self.desc_ch = self._channel(ROBOT_DESCRIPTION_TOPIC, STRING_SCHEMA, STRING_MSGDEF)
-            self.static_ch = self._channel(TF_STATIC_TOPIC, TF_SCHEMA, TF_MSGDEF)
-            self.tf_ch = self._channel(TF_TOPIC, TF_SCHEMA, TF_MSGDEF)
-            self.ee_ch = self._channel(EE_ACTUAL_TOPIC, POINT_STAMPED_SCHEMA, POINT_STAMPED_MSGDEF)
-            self.eed_ch = self._channel(EE_DESIRED_TOPIC, POINT_STAMPED_SCHEMA, POINT_STAMPED_MSGDEF)
-            self._tf = TFMessageEncoder([(j.parent, j.child) for j in self.kin.driven])
-            self._pt = PointStampedEncoder(self.kin.model.root)
 
     def _channel(self, topic: str, schema_name: str, text: str) -> Any:
         fg = self._fg
@@ -122,25 +96,20 @@ class FoxgloveOutput:
         log = self.tick.log
         for i, ts in enumerate(stamps):
             log(CDR_LE_HEADER + rec[i].tobytes(), log_time=ts)
-        if self.kin is None:
+        arm = self.arm
+        if arm is None:
             return
+        desc, static, *moving = self.arm_channels
         now = time.monotonic()
         if now - self._latched_at >= LATCH_S:  # for clients that connected since
             self._latched_at = now
-            enc, trans, rot = self._static
-            self.desc_ch.log(self._desc, log_time=stamps[0])
-            self.static_ch.log(enc.encode(stamps[0], trans, rot), log_time=stamps[0])
-        x, ee, ee_d = cols["x"], cols["ee"], cols["ee_d"]
-        kin, pt = self.kin, self._pt
+            desc.log(arm.description, log_time=stamps[0])
+            static.log(arm.tf_static(stamps[0]), log_time=stamps[0])
+        x, x_d, ee, ee_d = cols["x"], cols["x_d"], cols["ee"], cols["ee_d"]
         for i, ts in enumerate(stamps):
-            if not np.isfinite(x[i]).all():
-                continue
-            trans, rot = kin.joint_transforms(x[i])
-            self.tf_ch.log(self._tf.encode(ts, trans, rot), log_time=ts)
-            a = ee[i] if np.isfinite(ee[i]).all() else kin.end_effector(x[i])
-            d = ee_d[i] if np.isfinite(ee_d[i]).all() else kin.end_effector(cols["x_d"][i])
-            self.ee_ch.log(pt.encode(ts, a), log_time=ts)
-            self.eed_ch.log(pt.encode(ts, d), log_time=ts)
+            msgs = arm.tick(ts, x[i], x_d[i], ee[i], ee_d[i])
+            for ch, payload in zip(moving, msgs or (), strict=False):
+                ch.log(payload, log_time=ts)
 
     def close(self, timeout_s: float) -> None:
         self.server.stop()

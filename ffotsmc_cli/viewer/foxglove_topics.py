@@ -86,27 +86,67 @@ def kinematics_from_metadata(meta: dict[str, str], joint_names: list[str]) -> Ar
     return ArmKinematics(model, list(names), meta.get("end_effector_link") or None, tuple(offset))
 
 
+#: The arm's topics: (topic, schema name, ros2msg text), in the order of ArmMessages.
+ARM_TOPICS = (
+    (ROBOT_DESCRIPTION_TOPIC, STRING_SCHEMA, STRING_MSGDEF),
+    (TF_STATIC_TOPIC, TF_SCHEMA, TF_MSGDEF),
+    (TF_TOPIC, TF_SCHEMA, TF_MSGDEF),
+    (EE_ACTUAL_TOPIC, POINT_STAMPED_SCHEMA, POINT_STAMPED_MSGDEF),
+    (EE_DESIRED_TOPIC, POINT_STAMPED_SCHEMA, POINT_STAMPED_MSGDEF),
+)
+
+
+class ArmMessages:
+    """The CDR messages of :data:`ARM_TOPICS` for one arm: what the log writes and the
+    live Foxglove server (``foxglove_live.py``) sends, from the same encoders."""
+
+    def __init__(self, kin: ArmKinematics) -> None:
+        self.kin = kin
+        self._tf = TFMessageEncoder([(j.parent, j.child) for j in kin.driven])
+        self._pt = PointStampedEncoder(kin.model.root)
+        static = kin.static_transforms()
+        self._static = TFMessageEncoder([(p, c) for p, c, _t, _r in static])
+        self._static_t = [t for *_x, t, _r in static]
+        self._static_r = [r for *_x, r in static]
+        #: /robot_description's one message.
+        self.description = encode_string(description_text(kin.model))
+
+    def tf_static(self, stamp_ns: int) -> bytes:
+        return self._static.encode(stamp_ns, self._static_t, self._static_r)
+
+    def tick(
+        self,
+        stamp_ns: int,
+        x: NDArray[np.float64],
+        x_d: NDArray[np.float64],
+        ee: NDArray[np.float64] | None,
+        ee_d: NDArray[np.float64] | None,
+    ) -> tuple[bytes, bytes, bytes] | None:
+        """/tf, /end_effector/actual and /end_effector/desired at ``x`` (None if x is not
+        finite: a diverged tick has no pose). An end effector that is None or not finite
+        is the URDF's forward kinematics of x (x_d)."""
+        if not np.isfinite(x).all():
+            return None
+        kin, pt = self.kin, self._pt
+        trans, rot = kin.joint_transforms(x)
+        if ee is None or not np.isfinite(ee).all():
+            ee = kin.end_effector(x)
+        if ee_d is None or not np.isfinite(ee_d).all():
+            ee_d = kin.end_effector(x_d)
+        return self._tf.encode(stamp_ns, trans, rot), pt.encode(stamp_ns, ee), pt.encode(stamp_ns, ee_d)
+
+
 class FoxgloveTopics:
-    """Writes the topics of the module docstring into ``writer`` as a run goes."""
+    """Writes :data:`ARM_TOPICS` into ``writer`` as a run goes (module docstring)."""
 
     def __init__(self, writer: Any, kin: ArmKinematics, every: int) -> None:
-        self.writer, self.kin = writer, kin
+        self.writer = writer
         self.every = max(1, int(every))
-        root = kin.model.root
-        self._tf = TFMessageEncoder([(j.parent, j.child) for j in kin.driven])
-        self._pt = PointStampedEncoder(root)
+        self.arm = ArmMessages(kin)
+        desc, static, *self._cids = [writer.add_channel(t, name, text) for t, name, text in ARM_TOPICS]
         t0 = writer.last_time_ns
-        desc = writer.add_channel(ROBOT_DESCRIPTION_TOPIC, STRING_SCHEMA, STRING_MSGDEF)
-        writer.write_raw(desc, t0, encode_string(description_text(kin.model)))
-        static = kin.static_transforms()
-        tf_static = writer.add_channel(TF_STATIC_TOPIC, TF_SCHEMA, TF_MSGDEF)
-        enc = TFMessageEncoder([(p, c) for p, c, _t, _r in static])
-        writer.write_raw(
-            tf_static, t0, enc.encode(t0, [t for *_x, t, _r in static], [r for *_x, r in static])
-        )
-        self._tf_cid = writer.add_channel(TF_TOPIC, TF_SCHEMA, TF_MSGDEF)
-        self._ee_cid = writer.add_channel(EE_ACTUAL_TOPIC, POINT_STAMPED_SCHEMA, POINT_STAMPED_MSGDEF)
-        self._eed_cid = writer.add_channel(EE_DESIRED_TOPIC, POINT_STAMPED_SCHEMA, POINT_STAMPED_MSGDEF)
+        writer.write_raw(desc, t0, self.arm.description)
+        writer.write_raw(static, t0, self.arm.tf_static(t0))
         self.messages = 0
 
     def tick(
@@ -120,16 +160,21 @@ class FoxgloveTopics:
         """After the writer wrote tick ``k``: its transforms, every ``every``-th tick."""
         if k % self.every:
             return
-        w, ts = self.writer, self.writer.last_time_ns
-        if not np.isfinite(x).all():  # a diverged tick has no pose
+        w = self.writer
+        ts = w.last_time_ns
+        msgs = self.arm.tick(ts, x, x_d, ee, ee_d)
+        if msgs is None:
             return
-        trans, rot = self.kin.joint_transforms(x)
-        w.write_raw(self._tf_cid, ts, self._tf.encode(ts, trans, rot), k)
-        w.write_raw(self._ee_cid, ts, self._pt.encode(ts, self.kin.end_effector(x) if ee is None else ee), k)
-        w.write_raw(
-            self._eed_cid, ts, self._pt.encode(ts, self.kin.end_effector(x_d) if ee_d is None else ee_d), k
-        )
+        for cid, payload in zip(self._cids, msgs, strict=True):
+            w.write_raw(cid, ts, payload, k)
         self.messages += 3
 
 
-__all__ = ["TF_RATE_HZ", "FoxgloveTopics", "description_text", "kinematics_from_metadata"]
+__all__ = [
+    "ARM_TOPICS",
+    "TF_RATE_HZ",
+    "ArmMessages",
+    "FoxgloveTopics",
+    "description_text",
+    "kinematics_from_metadata",
+]
