@@ -22,8 +22,11 @@ Why a process and not a thread: a sender thread holds the GIL for the ~60
 ``send_columns`` calls of every batch, and the real-time loop then waits for it
 at its release; measured with ``benchmarks/bench_live_view.py`` (period jitter
 p99 0.35-0.6 ms with a thread, on this 2-core machine), which also measures the
-cost per tick in the lock-step loop. The child is started before the loop
-raises its own priority, and sets normal scheduling for itself.
+cost per tick in the lock-step loop. Why a raw pipe and not
+``multiprocessing.Queue``: that queue pickles in a feeder thread of the
+loop's own process (the GIL again) and its ``put`` takes a lock. The child is
+started before the loop raises its own priority, and sets normal scheduling
+for itself.
 """
 
 from __future__ import annotations
