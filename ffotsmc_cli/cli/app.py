@@ -12,6 +12,7 @@ from ffotsmc_cli.cli.common import EXIT_BAD_INPUT, EXIT_RUN_FAILED, SET_HELP
 from ffotsmc_cli.cli.common import fail as _fail
 from ffotsmc_cli.cli.common import load as _load
 from ffotsmc_cli.cli.common import with_path as _with_path
+from ffotsmc_cli.cli import view as _view
 
 app = typer.Typer(
     name="ffotsmc",
@@ -67,11 +68,21 @@ def run(
     gui: bool = typer.Option(False, "--gui", help="PyBullet only: open the GUI (needs a display)."),
     force: bool = typer.Option(False, "--force", help="Replace the --log file if it exists."),
     sets: list[str] = typer.Option([], "--set", help=SET_HELP),
+    # The live view (cli/view.py), shared with compare.
+    spawn: bool = _view.LIVE_SPAWN,
+    connect: str | None = _view.LIVE_CONNECT,
+    serve: bool = _view.LIVE_SERVE,
+    save: Path | None = _view.LIVE_SAVE,
+    view_rate: float = _view.LIVE_RATE,
+    grpc_port: int = _view.LIVE_GRPC_PORT,
+    web_port: int = _view.LIVE_WEB_PORT,
+    foxglove: bool = _view.LIVE_FOXGLOVE,
+    foxglove_port: int = _view.LIVE_FOXGLOVE_PORT,
     from_log: Path | None = typer.Option(
         None, "--from-log", help="Rerun the run of this log: its config, input files and variant."
     ),
 ) -> None:
-    """Run one experiment and record every tick to an MCAP file."""
+    """Run one experiment and record every tick to an MCAP file (and watch it live: Rerun, Foxglove)."""
     import shutil
     import tempfile
 
@@ -89,7 +100,8 @@ def run(
     else:
         path, exp, text = _load(config, sets)
     try:
-        _run_loaded(path, exp, text, variant, log, quiet, dry_run, gui, force)
+        live = (spawn, connect, serve, save, view_rate, grpc_port, web_port, foxglove, foxglove_port)
+        _run_loaded(path, exp, text, variant, log, quiet, dry_run, gui, force, live)
     finally:
         if inputs_dir is not None:
             shutil.rmtree(inputs_dir, ignore_errors=True)
@@ -118,7 +130,7 @@ def _load_from_log(log_path: Path, sets: list[str], folder: Path):  # noqa: ANN2
     return log_path, exp, text, logged.meta.get("variant")
 
 
-def _run_loaded(path, exp, text, variant, log, quiet, dry_run, gui, force) -> None:  # noqa: ANN001, PLR0913
+def _run_loaded(path, exp, text, variant, log, quiet, dry_run, gui, force, live_options) -> None:  # noqa: ANN001, PLR0913
     from ffotsmc_cli.config import ConfigError
     from ffotsmc_cli.control.controller import canonical_variant
     from ffotsmc_cli.run import run_experiment
@@ -133,8 +145,10 @@ def _run_loaded(path, exp, text, variant, log, quiet, dry_run, gui, force) -> No
         if exp.plant.type != "pybullet":
             raise _fail('--gui: only for plant.type = "pybullet"')
         exp = exp.model_copy(update={"plant": exp.plant.model_copy(update={"gui": True})})
+    live = _view.live_setup(*live_options)
     try:
-        res = run_experiment(
+        res = live.call(
+            run_experiment,
             exp,
             text,
             variant=variant,
@@ -151,6 +165,7 @@ def _run_loaded(path, exp, text, variant, log, quiet, dry_run, gui, force) -> No
     except OSError as exc:
         raise _fail(f"cannot write log: {exc}", EXIT_RUN_FAILED) from None
     _print_summary(res)
+    live.serve_until_stopped()
     if res.status == "diverged":
         typer.echo(f"error: run diverged: {res.reason}; log valid up to there: {res.log_path}", err=True)
         raise typer.Exit(EXIT_RUN_FAILED)
@@ -173,6 +188,14 @@ def compare(
         None, "--plot", help="Also draw the tracking errors over time to this PNG (Fig. 6 style)."
     ),
     sets: list[str] = typer.Option([], "--set", help=SET_HELP + " Configs only."),
+    # The live view (cli/view.py), shared with run; configs only.
+    spawn: bool = _view.LIVE_SPAWN,
+    connect: str | None = _view.LIVE_CONNECT,
+    serve: bool = _view.LIVE_SERVE,
+    save: Path | None = _view.LIVE_SAVE,
+    view_rate: float = _view.LIVE_RATE,
+    grpc_port: int = _view.LIVE_GRPC_PORT,
+    web_port: int = _view.LIVE_WEB_PORT,
 ) -> None:
     """MAE table (eq. (37)) of several variants on one config, or of finished logs."""
     from ffotsmc_cli.analysis.mae import build_table, mae_for_table, render, table_from_logs
@@ -187,6 +210,8 @@ def compare(
     if logs and sets:
         raise _fail("--set: only for a config; a finished log cannot be changed")
     if logs:
+        if spawn or connect is not None or serve or save is not None:
+            raise _fail("--spawn/--connect/--serve/--save: the live view is for runs of a config, not logs")
         try:
             table = table_from_logs(logs)
         except LogError as exc:
@@ -199,8 +224,11 @@ def compare(
 
         path, exp, text = _load(inputs[0], sets)
         names = _variants_arg(variants)
+        live = _view.live_setup(spawn, connect, serve, save, view_rate, grpc_port, web_port)
         try:
-            results = run_variants(exp, text, names, log_dir=log_dir, jobs=jobs, config_label=str(path))
+            results = live.call(
+                run_variants, exp, text, names, log_dir=log_dir, jobs=jobs, config_label=str(path)
+            )
         except ConfigError as exc:
             raise _fail(_with_path(path, exc)) from None
         except OSError as exc:
@@ -232,6 +260,8 @@ def compare(
         except (LogError, OSError) as exc:
             raise _fail(f"--plot: {exc}", EXIT_RUN_FAILED) from None
         typer.echo(f"wrote {plot}")
+    if not logs:
+        live.serve_until_stopped()
 
 
 def _emit(text: str, out: Path | None) -> None:

@@ -1,0 +1,180 @@
+"""The Foxglove-ready topics of a run log: the arm as Foxglove's 3D panel draws it.
+
+Written into the run's own MCAP file through the writer's generic channel API
+(``LogWriter.add_channel`` / ``write_raw``), in the file's ros2msg/CDR family
+(topics and schemas: ``logs/schema.py``):
+
+* ``/robot_description``: the URDF text, once at the start;
+* ``/tf_static``: once, the fixed joints and the end-effector frame;
+* ``/tf``: every ``every``-th tick, the parent -> child transform of each
+  driven joint at the measured x (``viewer/urdf_kinematics.py``);
+* ``/end_effector/actual`` and ``/end_effector/desired`` at the same ticks: the
+  logged end effector and its reference when the plant has them, else the
+  URDF's forward kinematics of x and x_d.
+
+Decimated because a full set of transforms costs several times a tick of the
+writer (``benchmarks/bench_log.py`` measures both); 50 Hz is smooth on screen,
+and the exact per-tick values stay in ``/ffotsmc/tick``.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ffotsmc_cli.logs.schema import (
+    EE_ACTUAL_TOPIC,
+    EE_DESIRED_TOPIC,
+    POINT_STAMPED_MSGDEF,
+    POINT_STAMPED_SCHEMA,
+    ROBOT_DESCRIPTION_TOPIC,
+    STRING_MSGDEF,
+    STRING_SCHEMA,
+    TF_MSGDEF,
+    TF_SCHEMA,
+    TF_STATIC_TOPIC,
+    TF_TOPIC,
+    PointStampedEncoder,
+    TFMessageEncoder,
+    encode_string,
+)
+from ffotsmc_cli.viewer.urdf_kinematics import ArmKinematics, UrdfError, UrdfModel
+
+#: Rate of /tf and the end-effector points in the log (Hz).
+TF_RATE_HZ = 50.0
+
+_MESH = re.compile(r'(<mesh\b[^>]*\bfilename\s*=\s*")([^"]+)(")')
+
+
+def description_text(model: UrdfModel) -> str:
+    """The URDF text for /robot_description: relative mesh paths as absolute ``file://``
+    URIs (a viewer reading the log elsewhere cannot resolve them against the file)."""
+    if model.path is None:
+        return model.text
+    base = model.path.parent
+
+    def absolute(m: re.Match[str]) -> str:
+        name = m.group(2)
+        if "://" in name or name.startswith("/"):
+            return m.group(0)
+        return f"{m.group(1)}{(base / name).resolve().as_uri()}{m.group(3)}"
+
+    return _MESH.sub(absolute, model.text)
+
+
+def kinematics_from_metadata(meta: dict[str, str], joint_names: list[str]) -> ArmKinematics | None:
+    """The arm's kinematics from a run's metadata (``urdf``, ``urdf_joint_names``,
+    ``end_effector_link``, ``end_effector_offset_m``: what a plant's ``log_metadata``
+    gives), or None when the plant names no URDF. A URDF that cannot be used
+    raises :class:`UrdfError` (one line)."""
+    path = meta.get("urdf", "")
+    if not path:
+        return None
+    if not Path(path).is_file():
+        raise UrdfError(f"URDF {path} not found")
+    try:
+        names = json.loads(meta.get("urdf_joint_names", "") or "null") or joint_names
+        offset = json.loads(meta.get("end_effector_offset_m", "") or "null") or (0.0, 0.0, 0.0)
+    except ValueError:
+        names, offset = joint_names, (0.0, 0.0, 0.0)
+    model = UrdfModel.from_file(path)
+    return ArmKinematics(model, list(names), meta.get("end_effector_link") or None, tuple(offset))
+
+
+#: The arm's topics: (topic, schema name, ros2msg text), in the order of ArmMessages.
+ARM_TOPICS = (
+    (ROBOT_DESCRIPTION_TOPIC, STRING_SCHEMA, STRING_MSGDEF),
+    (TF_STATIC_TOPIC, TF_SCHEMA, TF_MSGDEF),
+    (TF_TOPIC, TF_SCHEMA, TF_MSGDEF),
+    (EE_ACTUAL_TOPIC, POINT_STAMPED_SCHEMA, POINT_STAMPED_MSGDEF),
+    (EE_DESIRED_TOPIC, POINT_STAMPED_SCHEMA, POINT_STAMPED_MSGDEF),
+)
+
+
+class ArmMessages:
+    """The CDR messages of :data:`ARM_TOPICS` for one arm: what the log writes and the
+    live Foxglove server (``foxglove_live.py``) sends, from the same encoders."""
+
+    def __init__(self, kin: ArmKinematics) -> None:
+        self.kin = kin
+        self._tf = TFMessageEncoder([(j.parent, j.child) for j in kin.driven])
+        self._pt = PointStampedEncoder(kin.model.root)
+        static = kin.static_transforms()
+        self._static = TFMessageEncoder([(p, c) for p, c, _t, _r in static])
+        self._static_t = [t for *_x, t, _r in static]
+        self._static_r = [r for *_x, r in static]
+        #: /robot_description's one message.
+        self.description = encode_string(description_text(kin.model))
+
+    def tf_static(self, stamp_ns: int) -> bytes:
+        return self._static.encode(stamp_ns, self._static_t, self._static_r)
+
+    def tick(
+        self,
+        stamp_ns: int,
+        x: NDArray[np.float64],
+        x_d: NDArray[np.float64],
+        ee: NDArray[np.float64] | None,
+        ee_d: NDArray[np.float64] | None,
+    ) -> tuple[bytes, bytes, bytes] | None:
+        """/tf, /end_effector/actual and /end_effector/desired at ``x`` (None if x is not
+        finite: a diverged tick has no pose). An end effector that is None or not finite
+        is the URDF's forward kinematics of x (x_d)."""
+        if not np.isfinite(x).all():
+            return None
+        kin, pt = self.kin, self._pt
+        trans, rot = kin.joint_transforms(x)
+        if ee is None or not np.isfinite(ee).all():
+            ee = kin.end_effector(x)
+        if ee_d is None or not np.isfinite(ee_d).all():
+            ee_d = kin.end_effector(x_d)
+        return self._tf.encode(stamp_ns, trans, rot), pt.encode(stamp_ns, ee), pt.encode(stamp_ns, ee_d)
+
+
+class FoxgloveTopics:
+    """Writes :data:`ARM_TOPICS` into ``writer`` as a run goes (module docstring)."""
+
+    def __init__(self, writer: Any, kin: ArmKinematics, every: int) -> None:
+        self.writer = writer
+        self.every = max(1, int(every))
+        self.arm = ArmMessages(kin)
+        desc, static, *self._cids = [writer.add_channel(t, name, text) for t, name, text in ARM_TOPICS]
+        t0 = writer.last_time_ns
+        writer.write_raw(desc, t0, self.arm.description)
+        writer.write_raw(static, t0, self.arm.tf_static(t0))
+        self.messages = 0
+
+    def tick(
+        self,
+        k: int,
+        x: NDArray[np.float64],
+        x_d: NDArray[np.float64],
+        ee: NDArray[np.float64] | None,
+        ee_d: NDArray[np.float64] | None,
+    ) -> None:
+        """After the writer wrote tick ``k``: its transforms, every ``every``-th tick."""
+        if k % self.every:
+            return
+        w = self.writer
+        ts = w.last_time_ns
+        msgs = self.arm.tick(ts, x, x_d, ee, ee_d)
+        if msgs is None:
+            return
+        for cid, payload in zip(self._cids, msgs, strict=True):
+            w.write_raw(cid, ts, payload, k)
+        self.messages += 3
+
+
+__all__ = [
+    "ARM_TOPICS",
+    "TF_RATE_HZ",
+    "ArmMessages",
+    "FoxgloveTopics",
+    "description_text",
+    "kinematics_from_metadata",
+]
