@@ -148,11 +148,56 @@ def test_cli_bad_options_are_one_line_and_exit_2(tmp_path, args, words):
         assert w in err, (w, err)
 
 
-def test_cli_bad_config_and_hardware_plant(tmp_path):
+def test_cli_bad_config_and_a_real_arm_needs_yes(tmp_path):
     res = runner.invoke(app, ["identify", str(tmp_path / "missing.toml")])
     assert res.exit_code == 2 and "config file not found" in res.stderr
-    can = sorted((ROOT / "configs").rglob("*.toml"))
-    can = [p for p in can if tomllib.loads(p.read_text()).get("plant", {}).get("type") == "can"]
-    if can:
-        res = runner.invoke(app, ["identify", str(can[0])])
-        assert res.exit_code == 2 and res.stderr.count("\n") == 1, res.stderr
+    # A CAN config without [plant.emulate] is a real arm: nothing moves without --yes.
+    res = runner.invoke(app, ["identify", str(ROOT / "configs" / "can" / "paper-robot.toml")])
+    assert res.exit_code == 2 and res.stderr.count("\n") == 1, res.stderr
+    assert "--dry-run" in res.stderr and "--yes" in res.stderr
+
+
+def test_dry_run_on_the_hardware_path_shows_the_excitation_and_its_limits(tmp_path):
+    res = runner.invoke(app, ["identify", "can/emulated-iiwa", "--dry-run", "--duration", "10"])
+    assert res.exit_code == 0, res.output
+    lines = res.stdout.splitlines()
+    assert lines[0].startswith("excitation: 15.5 s (7750 periods)") and "opens no bus" in lines[0]
+    rows = [ln.split() for ln in lines[2:9]]
+    assert [r[0] for r in rows] == [str(j) for j in range(1, 8)]
+    # Peak speeds below the velocity limits, positions inside [plant.safety].
+    for r in rows:
+        assert float(r[7]) < float(r[8])
+    assert runner.invoke(app, ["identify", _siso_config(tmp_path), "--dry-run"]).exit_code == 2
+
+
+def _lockstep_twin(exp_path):  # noqa: ANN001
+    """The emulated arm of a CAN config as a lock-step plant: the same PyBullet iiwa,
+    its encoder quantised as the CAN path's counts_per_rev (2^19) quantises it."""
+    data = tomllib.loads(exp_path.read_text())
+    plant = data["plant"]["emulate"]["plant"]
+    plant["actuator"]["encoder_counts_per_rev"] = [524288]
+    data["plant"] = plant
+    return parse_experiment(data, "twin", exp_path.parent)
+
+
+def test_identify_on_the_can_path_matches_the_lockstep_identification(tmp_path):
+    """The hardware path (the real-time loop over the virtual bus, one logged run per
+    pass, every safety stop active) gives the Mo, Co of the lock-step identification
+    of the same emulated iiwa: Mo within 1 %, Co within 2 % per joint (measured:
+    0.1 % and 0.4 %; what differs is the command's 0.01 N m resolution)."""
+    from ffotsmc_cli.config import load_experiment
+    from ffotsmc_cli.logs import read_log
+
+    path = ROOT / "configs" / "can" / "emulated-iiwa.toml"
+    exp, text = load_experiment(path)
+    hw = identify(exp, duration_s=8.0, passes=1, log_dir=str(tmp_path), progress=False, config_text=text)
+    lock = identify(_lockstep_twin(path), pose=hw.pose, duration_s=8.0, passes=1)
+    for a, b in zip(hw.fits, lock.fits, strict=True):
+        assert a.Mo == pytest.approx(b.Mo, rel=0.01)
+        assert a.Co == pytest.approx(b.Co, rel=0.02)
+        assert a.r2 > 0.95
+    logs = sorted(tmp_path.glob("*.mcap"))
+    assert len(logs) == 1
+    log = read_log(logs[0])
+    assert log.status == "completed" and log.samples == round(13.5 / 0.002)
+    assert log.config_text == text

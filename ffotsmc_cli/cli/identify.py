@@ -31,14 +31,36 @@ def identify_command(
     delay: int | None = typer.Option(
         None, "--delay", help="Measurement delay (samples); default: the plant's configured delay, else 0."
     ),
+    passes: int = typer.Option(
+        3, "--passes", min=1, max=10, help="Passes, each tracking with the previous pass's Mo, Co."
+    ),
     fmt: str = typer.Option("toml", "--format", help="toml (table + snippet) | json"),
     out: Path | None = typer.Option(None, "--out", help="Also write the TOML snippet to this file."),
+    dry_run: bool = typer.Option(
+        False, "--dry-run", help="Print the excitation and the limits it comes near; run nothing."
+    ),
+    yes: bool = typer.Option(
+        False, "--yes", help="A real arm (CAN config without [plant.emulate]): move it without asking."
+    ),
+    log_dir: Path | None = typer.Option(
+        None, "--log-dir", help="Wall-clock plants: folder for each pass's log (default: [log] dir)."
+    ),
 ) -> None:
-    """Excite each joint, fit the diagonal Mo, Co of eq. (2) by least squares, print a TOML snippet."""
+    """Excite each joint, fit the diagonal Mo, Co of eq. (2) by least squares, print a TOML snippet.
+
+    On a CAN arm each pass is a run of the real-time loop with every safety stop
+    active, logged like any run; the excitation stays inside [plant.safety] and
+    starts and ends at rest at the trajectory's first point (see --dry-run).
+    """
     import numpy as np
 
     from ffotsmc_cli.config import ConfigError, load_experiment
-    from ffotsmc_cli.run.identify import identify
+    from ffotsmc_cli.run.identify import (
+        IdentificationStopped,
+        _wall_clock,
+        excitation_plan,
+        identify,
+    )
     from ffotsmc_cli.config.builtin import resolve_config
 
     if fmt not in ("toml", "json"):
@@ -53,7 +75,7 @@ def identify_command(
         raise _fail(f"--amplitude-deg: positive numbers needed, got {amplitude_deg!r}")
     path = resolve_config(config)
     try:
-        exp, _ = load_experiment(path)
+        exp, text = load_experiment(path)
         n = exp.n_joints
         if len(amps) not in (1, n):
             raise _fail(f"--amplitude-deg: expected 1 or {n} values, got {len(amps)}")
@@ -63,6 +85,20 @@ def identify_command(
             if len(vals) != n:
                 raise _fail(f"--pose-deg: expected {n} values (one per joint), got {len(vals)}")
             pose = [math.radians(v) for v in vals]
+        wall = _wall_clock(exp)
+        if dry_run:
+            if not wall:
+                raise _fail('--dry-run: only for wall-clock (hardware) plants, such as plant.type = "can"')
+            from ffotsmc_cli.run.identify import mean_pose
+            from ffotsmc_cli.run.setup import make_gains
+
+            g = make_gains(exp)
+            p = np.array(pose) if pose is not None else mean_pose(exp)
+            amp = np.broadcast_to(np.radians(np.array(amps, dtype=float)), (n,)).copy()
+            typer.echo(excitation_plan(exp, p, amp, duration, g.mo, g.co), nl=False)
+            return
+        if wall and getattr(exp.plant, "emulate", None) is None and not yes:
+            raise _fail("this moves a real arm: check what it will do with --dry-run, then give --yes")
         result = identify(
             exp,
             pose=None if pose is None else np.array(pose),
@@ -70,9 +106,14 @@ def identify_command(
             duration_s=duration,
             bandwidth_hz=bandwidth_hz,
             delay_samples=delay,
+            passes=passes,
+            log_dir=None if log_dir is None else str(log_dir),
+            config_text=text,
         )
     except ConfigError as exc:
         raise _fail(str(exc)) from None
+    except IdentificationStopped as exc:
+        raise _fail(f"identification stopped: {exc}", 1) from None
     except FloatingPointError as exc:
         raise _fail(
             f"identification failed: {exc}; lower --amplitude-deg or --bandwidth-hz, or give a "

@@ -203,6 +203,54 @@ def excitation_reference(
     return x, xd, xdd, slice(a, N)
 
 
+class ExcitationPID:
+    """The decentralised PID with acceleration and velocity feed-forward that tracks
+    the excitation (module docstring, step 2), on either loop.
+
+    Poles (s + w)^2 (s + w/10), scaled by the inertia guess: the slow integral
+    keeps the loop stable for a true inertia from 1/25 to about 15 times the
+    guess (Routh: 2.52 Mo_guess/J > 0.1; sampling: 2.1 w h Mo_guess/J < 1).
+    The torque is clipped at ``torque_limit``; the integral does not wind up
+    while it is (``saturated`` counts the samples where any joint was).
+    """
+
+    def __init__(
+        self,
+        ref: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]],
+        mo_guess: NDArray[np.float64],
+        co_guess: NDArray[np.float64],
+        bandwidth_hz: float,
+        h: float,
+        torque_limit: NDArray[np.float64] | None = None,
+    ) -> None:
+        self.ref_x, self.ref_v, self.ref_a = ref
+        n = self.ref_x.shape[1]
+        w = 2 * math.pi * bandwidth_hz
+        self.mo, self.co = mo_guess, co_guess
+        self.kd, self.kp, self.ki = mo_guess * 2.1 * w, mo_guess * 1.2 * w * w, mo_guess * 0.1 * w**3
+        self.lim = np.full(n, np.inf) if torque_limit is None else np.asarray(torque_limit, dtype=float)
+        self.h = h
+        self.integ = np.zeros(n)
+        self.saturated = 0
+
+    def torque(self, k: int, x: NDArray[np.float64], xdot: NDArray[np.float64]) -> NDArray[np.float64]:
+        e = self.ref_x[k] - x
+        tau = (
+            self.mo * self.ref_a[k]
+            + self.co * self.ref_v[k]
+            + self.kp * e
+            + self.kd * (self.ref_v[k] - xdot)
+            + self.ki * self.integ
+        )
+        if not np.all(np.isfinite(tau)) or not np.all(np.isfinite(x)):
+            raise FloatingPointError(f"excitation diverged at sample {k} (t = {k * self.h:.3f} s)")
+        clipped = np.clip(tau, -self.lim, self.lim)
+        sat = clipped != tau
+        self.integ += np.where(sat, 0.0, e * self.h)  # no integral wind-up while saturated
+        self.saturated += int(np.any(sat))
+        return clipped
+
+
 def run_excitation(
     backend,  # noqa: ANN001 - any lock-step Backend
     pose: NDArray[np.float64],
@@ -218,30 +266,15 @@ def run_excitation(
     x0, _ = backend.measure()
     ref_x, ref_v, ref_a, exc = excitation_reference(np.array(x0, dtype=float), pose, amplitude, duration_s, h)
     N, n = ref_x.shape
-    w = 2 * math.pi * bandwidth_hz
-    # Poles (s + w)^2 (s + w/10), scaled by the inertia guess: the slow integral
-    # keeps the loop stable for a true inertia from 1/25 to about 15 times the
-    # guess (Routh: 2.52 Mo_guess/J > 0.1; sampling: 2.1 w h Mo_guess/J < 1).
-    kd, kp, ki = mo_guess * 2.1 * w, mo_guess * 1.2 * w * w, mo_guess * 0.1 * w**3
-    lim = np.full(n, np.inf) if torque_limit is None else np.asarray(torque_limit, dtype=float)
+    pid = ExcitationPID((ref_x, ref_v, ref_a), mo_guess, co_guess, bandwidth_hz, h, torque_limit)
     xs = np.empty((N, n))
     taus = np.empty((N, n))
-    integ = np.zeros(n)
-    saturated = 0
     for k in range(N):
         x, xdot = backend.measure()
         xs[k] = x
-        e = ref_x[k] - x
-        tau = mo_guess * ref_a[k] + co_guess * ref_v[k] + kp * e + kd * (ref_v[k] - xdot) + ki * integ
-        if not np.all(np.isfinite(tau)) or not np.all(np.isfinite(x)):
-            raise FloatingPointError(f"excitation diverged at sample {k} (t = {k * h:.3f} s)")
-        clipped = np.clip(tau, -lim, lim)
-        sat = clipped != tau
-        integ += np.where(sat, 0.0, e * h)  # no integral wind-up while saturated
-        saturated += int(np.any(sat))
-        taus[k] = clipped
-        backend.apply(clipped)
-    return {"x": xs, "tau": taus, "ref_x": ref_x, "excitation": exc, "saturated": saturated}
+        taus[k] = tau = pid.torque(k, x, xdot)
+        backend.apply(tau)
+    return {"x": xs, "tau": taus, "ref_x": ref_x, "excitation": exc, "saturated": pid.saturated}
 
 
 def _lowpass(sig: NDArray[np.float64], h: float, cutoff_hz: float) -> NDArray[np.float64]:
@@ -321,6 +354,17 @@ def fit_excitation(
     return fit(data["x"][exc], data["tau"][exc], h, pose, delay, round(RAMP_S / h), torque_weight)
 
 
+def mean_pose(exp) -> NDArray[np.float64]:  # noqa: ANN001
+    """The default identification pose: the time average of the config's trajectory."""
+    from ffotsmc_cli.run.setup import make_trajectory
+
+    h = exp.run.sample_time_s
+    traj = make_trajectory(exp)
+    T = traj.duration_s if traj.duration_s is not None else 5.0
+    ts = np.arange(0.0, T, max(h, T / 2000))
+    return np.asarray(np.mean([traj.sample(float(t))[0] for t in ts], axis=0), dtype=np.float64)
+
+
 def identify(
     exp,  # noqa: ANN001 - a validated Experiment
     *,
@@ -330,22 +374,23 @@ def identify(
     bandwidth_hz: float = 4.0,
     delay_samples: int | None = None,
     passes: int = 3,
+    log_dir: str | None = None,
+    progress: bool | None = None,
+    config_text: str = "",
 ) -> Identification:
-    """Run the excitation on the experiment's backend and fit Mo, Co (module docstring)."""
-    from ffotsmc_cli.run.setup import make_gains, make_trajectory
+    """Run the excitation on the experiment's backend and fit Mo, Co (module docstring).
+
+    A wall-clock plant (a CAN arm) runs each pass through the real-time loop with
+    all its safety stops, one log per pass in ``log_dir`` (default: ``[log] dir``);
+    see :func:`_one_pass_wall`."""
+    from ffotsmc_cli.run.setup import make_gains
     from ffotsmc_cli.config.types import ConfigError
 
     n = exp.n_joints
-    h = exp.run.sample_time_s
     if duration_s < 4 * RAMP_S:
         raise ConfigError(f"--duration: at least {4 * RAMP_S:g} s, got {duration_s:g}")
     gains = make_gains(exp)
-    if pose is None:
-        traj = make_trajectory(exp)
-        T = traj.duration_s if traj.duration_s is not None else 5.0
-        ts = np.arange(0.0, T, max(h, T / 2000))
-        pose = np.mean([traj.sample(float(t))[0] for t in ts], axis=0)
-    pose = np.asarray(pose, dtype=np.float64)
+    pose = mean_pose(exp) if pose is None else np.asarray(pose, dtype=np.float64)
     if pose.shape != (n,):
         raise ConfigError(f"--pose: expected {n} values (one per joint), got {pose.size}")
     amp = np.broadcast_to(np.asarray(amplitude_rad, dtype=np.float64), (n,)).copy()
@@ -353,7 +398,26 @@ def identify(
     result = None
     done = 0
     while True:
-        result = _one_pass(exp, pose, amp, duration_s, mo_guess, co_guess, bandwidth_hz, delay_samples, gains)
+        if _wall_clock(exp):
+            result = _one_pass_wall(
+                exp,
+                pose,
+                amp,
+                duration_s,
+                mo_guess,
+                co_guess,
+                bandwidth_hz,
+                delay_samples,
+                gains,
+                log_dir=log_dir,
+                progress=progress,
+                label=f"pass {done + 1}",
+                config_text=config_text,
+            )
+        else:
+            result = _one_pass(
+                exp, pose, amp, duration_s, mo_guess, co_guess, bandwidth_hz, delay_samples, gains
+            )
         done += 1
         mo = np.array([f.Mo for f in result.fits])
         co = np.array([f.Co for f in result.fits])
@@ -431,6 +495,229 @@ def _one_pass(
             )
         elif f.r2 < 0.9:
             notes.append(f"joint {j + 1}: poor fit (R^2 = {f.r2:.3f})")
+    return Identification(
+        pose=pose,
+        amplitude=amp,
+        duration_s=duration_s,
+        delay_samples=delay,
+        h=h,
+        fits=fits,
+        joint_names=names,
+        saturated_fraction=sat,
+        notes=notes,
+    )
+
+
+# --- the hardware path ---------------------------------------------------------------
+
+
+class IdentificationStopped(RuntimeError):
+    """A pass on a wall-clock plant did not complete (a safety stop, Ctrl-C); one line."""
+
+
+def _wall_clock(exp) -> bool:  # noqa: ANN001
+    from ffotsmc_cli.plants.base import plant_class
+
+    try:
+        return plant_class(exp.plant.type).clock == "wall"
+    except ValueError:
+        return False
+
+
+def wall_excitation(
+    exp,  # noqa: ANN001
+    pose: NDArray[np.float64],
+    amp: NDArray[np.float64],
+    duration_s: float,
+) -> tuple[NDArray, NDArray, NDArray, slice, NDArray, list[str]]:
+    """The excitation a wall-clock plant runs, inside ``[plant.safety]``.
+
+    It starts and ends at the config trajectory's first point (where the arm must
+    stand for any run: ``safety.max_start_error``), moves to ``pose`` and back at
+    rest; the amplitude is cut to keep 5 deg inside position_min/position_max, and
+    the whole reference is then checked against the position and velocity limits
+    (one-line ConfigError) before any bus is opened. Returns x, xd, xdd, the
+    excitation slice, the amplitude used and notes.
+    """
+    from ffotsmc_cli.config.types import ConfigError
+    from ffotsmc_cli.run.safety import check_reference
+    from ffotsmc_cli.run.setup import make_trajectory
+
+    plant, h = exp.plant, exp.run.sample_time_s
+    s = plant.safety
+    lo = np.array(plant.per_joint(s.position_min))
+    hi = np.array(plant.per_joint(s.position_max))
+    notes: list[str] = []
+    out = (pose < lo) | (pose > hi)
+    if out.any():
+        j = int(np.argmax(out))
+        raise ConfigError(
+            f"--pose: joint {j + 1} at {math.degrees(pose[j]):.2f} deg is outside plant.safety's "
+            f"[{math.degrees(lo[j]):.1f}, {math.degrees(hi[j]):.1f}] deg"
+        )
+    room = np.minimum(pose - lo, hi - pose) - math.radians(5.0)
+    if (amp > room).any():
+        shrink = np.nonzero(amp > room)[0]
+        amp = np.minimum(amp, np.maximum(room, 0.0))
+        joints = ", ".join(str(j + 1) for j in shrink)
+        notes.append(f"amplitude reduced near the position limits on joints {joints}")
+    q0 = np.asarray(make_trajectory(exp).sample(0.0)[0], dtype=np.float64)
+    x, xd, xdd, exc = excitation_reference(q0, pose, amp, duration_s, h)
+    # ... and back to where it started, at rest, so that the arm ends where it began.
+    k_back = round(2.0 / h)
+    sb = np.arange(1, k_back + 1) / k_back
+    blend = 10 * sb**3 - 15 * sb**4 + 6 * sb**5
+    back = pose + blend[:, None] * (q0 - pose)
+    x = np.vstack([x, back, np.repeat(q0[None, :], round(0.5 / h), axis=0)])
+    xd = np.gradient(x, h, axis=0)
+    xdd = np.gradient(xd, h, axis=0)
+    check_reference(plant, x, xd, h, label="identification excitation")
+    return x, xd, xdd, exc, amp, notes
+
+
+def excitation_plan(
+    exp,  # noqa: ANN001
+    pose: NDArray[np.float64],
+    amp: NDArray[np.float64],
+    duration_s: float,
+    mo_guess: NDArray[np.float64],
+    co_guess: NDArray[np.float64],
+) -> str:
+    """What ``identify --dry-run`` prints: the trajectory and the limits it comes near."""
+    h = exp.run.sample_time_s
+    x, xd, xdd, exc, amp, notes = wall_excitation(exp, pose, amp, duration_s)
+    s = exp.plant.safety
+    pl = exp.plant
+    lo, hi = np.array(pl.per_joint(s.position_min)), np.array(pl.per_joint(s.position_max))
+    vl, tl = np.array(pl.per_joint(s.velocity_limit)), np.array(pl.per_joint(s.torque_limit))
+    ff = np.abs(mo_guess * xdd + co_guess * xd).max(axis=0)
+    rows = [
+        f"excitation: {x.shape[0] * h:.1f} s ({x.shape[0]} periods): 2 s to the pose, 1 s settle, "
+        f"{duration_s:g} s multisine, 2 s back, 0.5 s at rest; a dry run opens no bus",
+        f"{'joint':>7} {'pose deg':>9} {'amp deg':>8} {'min deg':>8} {'max deg':>8} {'limits deg':>17} "
+        f"{'|v| max':>8} {'v limit':>8} {'ff tau':>8} {'tau limit':>9}",
+    ]
+    for j in range(x.shape[1]):
+        rows.append(
+            f"{j + 1:>7} {math.degrees(pose[j]):>9.2f} {math.degrees(amp[j]):>8.2f} "
+            f"{math.degrees(x[:, j].min()):>8.2f} {math.degrees(x[:, j].max()):>8.2f} "
+            f"{f'[{math.degrees(lo[j]):.1f}, {math.degrees(hi[j]):.1f}]':>17} "
+            f"{np.abs(xd[:, j]).max():>8.3f} {vl[j]:>8.3g} {ff[j]:>8.3g} {tl[j]:>9.3g}"
+        )
+    rows.append("ff tau: the feed-forward Mo xdd + Co xd of the guess (gravity and feedback come on top)")
+    rows += [f"note: {n}" for n in notes]
+    return "\n".join(rows) + "\n"
+
+
+class _LoopPID:
+    """:class:`ExcitationPID` as a controller of the wall-clock loop (``step``/``applied``).
+
+    The loop passes the reference sample, not its index; the index is found by
+    matching it against the excitation (at most a few samples ahead, after a
+    skipped release), so the velocity feed-forward is the one of that sample.
+    """
+
+    def __init__(self, pid: ExcitationPID) -> None:
+        from ffotsmc_cli.control.controller import Diagnostics
+
+        self.pid = pid
+        n = pid.ref_x.shape[1]
+        z = np.zeros(n)
+        self.diag = Diagnostics(
+            e=np.zeros(n), s=z, u=np.zeros(n), tau=np.zeros(n), x1_hat=z, x2_hat=z, x3_hat=z, psi_hat=z
+        )
+        self._k = 0
+
+    def step(self, x, xdot, x_d, xdd_d):  # noqa: ANN001, ANN201 - the loop's controller interface
+        ref = self.pid.ref_x
+        k = self._k
+        while k + 1 < ref.shape[0] and not np.array_equal(ref[k], x_d) and k < self._k + 100:
+            k += 1
+        if not np.array_equal(ref[k], x_d):
+            k = self._k
+        tau = self.pid.torque(k, x, xdot)
+        self._k = k + 1
+        d = self.diag
+        d.e[:] = x - ref[k]
+        d.u[:] = tau
+        d.tau[:] = tau
+        return d
+
+    def applied(self, tau) -> None:  # noqa: ANN001
+        """The loop reports the torque the frames carried; the fit reads it from the log."""
+
+
+def _one_pass_wall(
+    exp,  # noqa: ANN001
+    pose,  # noqa: ANN001
+    amp,  # noqa: ANN001
+    duration_s: float,
+    mo_guess,  # noqa: ANN001
+    co_guess,  # noqa: ANN001
+    bandwidth_hz: float,
+    delay,  # noqa: ANN001
+    gains,  # noqa: ANN001
+    *,
+    log_dir: str | None,
+    progress: bool | None,
+    label: str,
+    config_text: str = "",
+) -> Identification:
+    """One pass on a wall-clock plant: the excitation run by the real-time loop
+    (``run/realtime.py``, every safety stop active) and logged like any run, then
+    the fit of eq. (2) on the x and tau read back from that log."""
+    from pathlib import Path
+
+    from ffotsmc_cli.logs import read_log
+    from ffotsmc_cli.run.realtime import run_realtime
+    from ffotsmc_cli.run.setup import prepare, utc_stamp
+
+    h = exp.run.sample_time_s
+    x, xd, xdd, exc, amp, notes = wall_excitation(exp, pose, amp, duration_s)
+    s = exp.plant.safety
+    lim = np.array(exp.plant.per_joint(s.torque_limit))
+    lim = np.minimum(lim, gains.torque_limit)
+    pid = ExcitationPID((x, xd, xdd), mo_guess, co_guess, bandwidth_hz, h, lim)
+    base = Path(log_dir or exp.log.dir) / f"{exp.name}-identify-{label.replace(' ', '')}-{utc_stamp()}.mcap"
+    path, i = base, 1
+    while path.exists():
+        path = base.with_name(f"{base.stem}-{i}.mcap")
+        i += 1
+    session = prepare(
+        exp,
+        config_text,
+        log_path=path,
+        config_label=f"identify {label}",
+        controller=_LoopPID(pid),
+        extra_metadata={
+            "planned_samples": str(x.shape[0]),
+            "controller": "identification excitation PID (ffotsmc identify)",
+            "dry_run": "false",
+        },
+    )
+    session.ref_x, session.ref_v, session.ref_a = x, xd, xdd
+    weight = float(session.plant.torque_weight)
+    if delay is None:
+        delay = int(np.max(np.asarray(session.plant.delay_samples)))
+    names = list(session.plant.joint_names)
+    res = run_realtime(session, progress=progress)
+    if res.status != "completed":
+        raise IdentificationStopped(f"{label}: {res.status}: {res.reason}; log: {path}")
+    log = read_log(path)
+    k = log.data["k"]
+    if k.shape[0] != x.shape[0] or np.any(np.diff(k) != 1):
+        raise IdentificationStopped(
+            f"{label}: {x.shape[0] - k.shape[0]} of {x.shape[0]} periods missing from the log "
+            f"(skipped releases); the fit needs every period; log: {path}"
+        )
+    if res.timing.get("missed_deadlines", 0.0) > 0:
+        notes.append(f"{label}: {res.timing['missed_deadlines']:g} missed deadline(s) (see the log's timing)")
+    data = {"x": log.data["x"], "tau": log.data["tau"], "excitation": exc, "saturated": pid.saturated}
+    fits = fit_excitation(data, pose, h, delay, weight)
+    sat = data["saturated"] / x.shape[0]
+    if sat > 0:
+        notes.append(f"torque limit reached in {100 * sat:.2f} % of the samples")
+    notes.append(f"{label} logged to {path}")
     return Identification(
         pose=pose,
         amplitude=amp,

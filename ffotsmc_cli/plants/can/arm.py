@@ -155,6 +155,23 @@ class CanArm(WallClockPlant):
 
             self._emulator = Emulator.from_config(self.cfg, self.h)
 
+    @property
+    def torque_weight(self) -> float:  # type: ignore[override]
+        """Of the simulated arm behind an in-process emulator (its physics decide how a
+        held torque shows in the positions, ``run/identify.py``); 1/2, continuous
+        physics, for a real arm."""
+        em = self._emulator
+        return float(em.plant.torque_weight) if em is not None else 0.5
+
+    @property
+    def delay_samples(self) -> int:  # type: ignore[override]
+        """Measurement delay the identification assumes: the emulated arm's own (the
+        synchronous drives add none), 0 for a real arm (give ``identify --delay``)."""
+        em = self._emulator
+        if em is None or em.clock != "sync":
+            return 0
+        return int(np.max(np.asarray(em.plant.delay_samples)))
+
     def log_metadata(self) -> dict[str, str]:
         return {
             "interface": self.cfg.interface,
