@@ -39,11 +39,23 @@ def register(app: typer.Typer) -> None:
         log: Path = typer.Argument(..., help="A run log (.mcap) written by ffotsmc run."),
         as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
         config: bool = typer.Option(False, "--config", help="Print the attached config.toml instead."),
+        export_can: Path | None = typer.Option(
+            None, "--export-can", help="CAN runs: write /can/frames to this .asc or .blf file."
+        ),
     ) -> None:
         """Config, variant, version, samples, topics, timing, MAE and how the run ended."""
         from ffotsmc_cli.analysis.info import info_json, render_info, summarize
 
         run = _read(log)
+        if export_can is not None:
+            from ffotsmc_cli.logs.can_frames import export_can as _export
+
+            try:
+                count = _export(log, export_can)
+            except ValueError as exc:
+                raise _fail(str(exc)) from None
+            typer.echo(f"wrote {count} frames to {export_can}")
+            return
         if config:
             if run.config_text is None:
                 raise _fail(f"{log}: no config.toml attachment in this log")

@@ -312,6 +312,9 @@ class CanPlantConfig(_Model):
     watchdog: WatchdogConfig = Field(default_factory=WatchdogConfig)
     realtime: RealtimeConfig = Field(default_factory=RealtimeConfig)
     emulate: Annotated[EmulatorConfig | None, BeforeValidator(_emulate_switch)] = None
+    #: Record every frame sent and received in the log (topic /can/frames,
+    #: ``logs/can_frames.py``); its cost is in docs/can.md.
+    log_frames: bool = True
 
     @property
     def n_joints(self) -> int:

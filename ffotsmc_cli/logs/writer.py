@@ -545,6 +545,16 @@ class LogWriter:
         if len(chunk) >= m.chunk_size:
             m.finish_chunk()
 
+    def add_topic(self, topic: str, schema_name: str, msgdef: str) -> Any:
+        """A further topic beside the ticks (ros2msg schema, CDR messages); returns its
+        ``add(log_time_ns, sequence, cdr_bytes)``, which appends one message to the chunk
+        being filled (e.g. ``logs/can_frames.py``'s raw CAN frames)."""
+        import functools
+
+        m = self._mcap
+        cid = m.channel(topic, "cdr", m.schema(schema_name, "ros2msg", msgdef.encode()), {})
+        return functools.partial(m.add, cid)
+
     def finish(self, status: str, reason: str = "", extra: dict[str, Any] | None = None) -> None:
         """Write how the run ended and close the file (idempotent)."""
         if self._closed:

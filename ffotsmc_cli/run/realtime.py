@@ -76,6 +76,7 @@ import numpy as np
 from ffotsmc_cli.analysis.mae import mae_deg_mm
 from ffotsmc_cli.analysis.timing import timing_stats
 from ffotsmc_cli.config.can import RealtimeConfig
+from ffotsmc_cli.logs.can_frames import FrameLog
 from ffotsmc_cli.plants.base import PlantFault
 from ffotsmc_cli.run.safety import StopReport, stop_sequence
 from ffotsmc_cli.run.setup import RunResult, Session, StopFlag
@@ -252,6 +253,8 @@ class _HardwareLoop:
         self.plant_error = ""
         self.rt = RealtimeState()
         self.wall_s = 0.0
+        # The plant's raw frames (a CAN arm's /can/frames), drained after each tick's log.
+        self.frame_log = FrameLog.attach(session.writer, session.plant)
 
     # The run ------------------------------------------------------------------------------
 
@@ -345,6 +348,7 @@ class _HardwareLoop:
         applied = ctrl.applied
         perf, sleep, wall_ns, wall = time.perf_counter, time.sleep, time.time_ns, time.time
         isfinite = math.isfinite
+        drain = self.frame_log.drain if self.frame_log is not None else None
         prev_wake = t0 - h  # the first period counts from one period before t0
         report = 500 if self.progress else planned + 1
         i = k = 0
@@ -434,6 +438,8 @@ class _HardwareLoop:
             late_send = sent > deadline + h
             overrun = skipped_now or late_send
             log(k, x, xdot, d, tau, None, wake - prev_wake, compute, age, overrun, wall_ns())
+            if drain is not None:
+                drain()
             k_arr[i] = k
             per_arr[i] = wake - prev_wake
             lat_arr[i] = late_raw
@@ -532,6 +538,8 @@ class _HardwareLoop:
         }
         if self.plant_error:
             extra["emulator_error"] = self.plant_error
+        if self.frame_log is not None:
+            self.frame_log.drain()  # the stop's frames too
         self.session.finish(self.status, self.reason, extra=extra)
 
     def result(self) -> RunResult:

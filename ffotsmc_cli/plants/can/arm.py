@@ -140,6 +140,9 @@ class CanArm(WallClockPlant):
         self.frames_tx = 0
         self._fault_code = [jf.fault_code for jf in self.codec.joints]
         self._poll_no = 0
+        #: Every frame received and sent, in order, until the run's log drains it
+        #: (``logs/can_frames.py``); None with ``plant.log_frames = false``.
+        self.frames: list[can.Message] | None = [] if cfg.log_frames else None
 
     @classmethod
     def from_config(cls, cfg: CanPlantConfig, h: float) -> CanArm:
@@ -271,6 +274,7 @@ class CanArm(WallClockPlant):
         recv = self.bus.recv
         ids = self.codec.feedback_ids
         psf = self.polls_since_fresh
+        frames = self.frames
         for j in range(self.n_joints):
             psf[j] += 1
         fresh = 0
@@ -284,6 +288,8 @@ class CanArm(WallClockPlant):
             if msg is None:
                 break
             wait = 0.0
+            if frames is not None:
+                frames.append(msg)
             if msg.is_error_frame:
                 self._error_frame(msg)
                 continue
@@ -496,8 +502,11 @@ class CanArm(WallClockPlant):
         send = self.bus.send
         if enable:
             self._last_units = units
+        frames = self.frames
+        stamp = time.time()
         for j in range(self.n_joints):
             msg = enc(j, units[j], enable, self._cmd_counter)
+            msg.timestamp, msg.is_rx = stamp, False
             try:
                 send(msg, 0.0)  # never block the loop on a full transmit queue
             except can.CanError as exc:
@@ -505,6 +514,8 @@ class CanArm(WallClockPlant):
                     self.commanded = True  # some drives got this set
                 raise BusFault(f"bus error: send failed ({self.joint_names[j]}): {exc}") from None
             self.frames_tx += 1
+            if frames is not None:
+                frames.append(msg)
         if enable:
             self.commanded = True
 
