@@ -50,6 +50,7 @@ def test_every_frame_on_the_bus_is_in_the_log_and_exports_to_asc_and_blf(tmp_pat
     frames = _logged(path)
     log = read_log(path)
     assert log.topic_schemas[FRAMES_TOPIC] == "can_msgs/msg/Frame" and not log.damaged
+
     # The analyser saw every frame of the run: the emulator's feedback (the arm's
     # rx, from when the arm's bus opened until it closed) and the arm's commands (tx).
     def key(fr) -> tuple:  # noqa: ANN001

@@ -109,14 +109,36 @@ class FrameLog:
         return cls(writer, frames) if isinstance(frames, list) else None
 
     def drain(self) -> None:
-        """Write every frame captured since the last call; the list is emptied."""
+        """Write every frame captured since the last call; the list is emptied.
+
+        :func:`encode_frame`, inlined: this runs every tick (about 2 us a frame)."""
         frames = self._frames
         if not frames:
             return
-        add, seq = self._add, self._seq
+        add, seq, pack = self._add, self._seq, _FRAME.pack
+        rx, tx, cdr = _RX, _TX, _CDR_LE
         for msg in frames:
-            ts, data = encode_frame(msg)
-            add(ts, seq & 0xFFFFFFFF, data)
+            ts = int(msg.timestamp * 1e9)
+            data = msg.data
+            if len(data) != 8:
+                data = bytes(data[:8]).ljust(8, b"\x00")
+            add(
+                ts,
+                seq & 0xFFFFFFFF,
+                pack(
+                    cdr,
+                    ts // 1_000_000_000,
+                    ts % 1_000_000_000,
+                    3,
+                    rx if msg.is_rx else tx,
+                    msg.arbitration_id,
+                    msg.is_remote_frame,
+                    msg.is_extended_id,
+                    msg.is_error_frame,
+                    msg.dlc,
+                    data,
+                ),
+            )
             seq += 1
         self.written += seq - self._seq
         self._seq = seq
