@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 import time
+from contextlib import suppress
 from typing import Any
 
 import can
@@ -53,7 +54,7 @@ from ffotsmc_cli.config.types import ConfigError
 from ffotsmc_cli.plants.base import PlantFault, WallClockPlant
 from ffotsmc_cli.plants.can.codec import ArmCodec, JointMap, open_bus  # noqa: F401 - re-exported
 
-from ffotsmc_cli.plants.can.codec import CAN_ERR_BUSOFF, TWO_PI  # noqa: E402, F401
+from ffotsmc_cli.plants.can.codec import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, TWO_PI  # noqa: E402, F401
 
 #: safety.velocity_limit must stay below this fraction of what the velocity signal
 #: carries, so that a reading over the limit is still a number and not the rail.
@@ -136,6 +137,14 @@ class CanArm(WallClockPlant):
         self.frames_rx = 0
         self.stale_frames = 0
         self.bad_frames = 0
+        #: Frames with a joint's feedback number but the other ID format (extended
+        #: against standard): another node's, ignored and counted.
+        self.foreign_frames = 0
+        self._fb_extended = [bool(jf.feedback.is_extended_frame) for jf in self.codec.joints]
+        self._last_data: list[bytes] = [b""] * n
+        #: The controller went bus-off (an error frame said so) and has not been
+        #: restarted since: what is handed to the driver now reaches no drive.
+        self.bus_off = False
         self.error_frames = 0
         self.frames_tx = 0
         self._fault_code = [jf.fault_code for jf in self.codec.joints]
@@ -249,7 +258,10 @@ class CanArm(WallClockPlant):
     def counters(self) -> dict[str, float]:
         return {
             "frames_rx": float(self.frames_rx),
+            "frames_tx": float(self.frames_tx),
             "stale_frames": float(self.stale_frames),
+            "foreign_frames": float(self.foreign_frames),
+            "bad_frames": float(self.bad_frames),
             "error_frames": float(self.error_frames),
         }
 
@@ -275,6 +287,7 @@ class CanArm(WallClockPlant):
         ids = self.codec.feedback_ids
         psf = self.polls_since_fresh
         frames = self.frames
+        fb_ext = self._fb_extended
         for j in range(self.n_joints):
             psf[j] += 1
         fresh = 0
@@ -296,6 +309,10 @@ class CanArm(WallClockPlant):
             j = ids.get(msg.arbitration_id)
             if j is None:
                 continue  # other traffic on the bus (our own commands, other nodes)
+            if msg.is_extended_id is not fb_ext[j]:
+                # Same number, other frame: 0x183 extended is not 0x183 standard.
+                self.foreign_frames += 1
+                continue
             fresh += self._feedback(j, msg, now)
         if self._extrapolate and fresh < self.n_joints:
             # A missing frame: the joint has moved on meanwhile (see WatchdogConfig),
@@ -316,21 +333,42 @@ class CanArm(WallClockPlant):
         jf = self.codec.joints[j]
         nm = jf.names
         self.frames_rx += 1
-        try:
-            sig = jf.feedback.decode(msg.data, decode_choices=False)
-        except Exception:  # noqa: BLE001 - a malformed frame is counted; the watchdog decides
+        data = msg.data
+        if len(data) != jf.feedback.length:
+            # The drive's frame has the DBC's length; another length on its ID is
+            # another sender or another DBC: its values cannot be trusted either way.
             self.bad_frames += 1
-            return 0
+            raise SafetyFault(
+                f"{self.joint_names[j]}: frame 0x{msg.arbitration_id:X} with {len(data)} data bytes, "
+                f"but {jf.feedback.name} has {jf.feedback.length} (a second sender on this ID, "
+                "or the wrong DBC?)"
+            )
+        try:
+            sig = jf.feedback.decode(data, decode_choices=False)
+        except Exception as exc:  # noqa: BLE001 - cantools raises many kinds
+            self.bad_frames += 1
+            raise SafetyFault(
+                f"{self.joint_names[j]}: frame 0x{msg.arbitration_id:X} does not decode as "
+                f"{jf.feedback.name}: {type(exc).__name__}"
+            ) from None
         steps = 1
         if jf.counter_mod:
             c = int(sig[nm.counter])
             last = self._counter[j]
             if last is not None:
                 steps = (c - last) % jf.counter_mod
+                if steps == 0 and data != self._last_data[j]:
+                    # One drive never sends two different frames for one sample: a
+                    # second sender on its ID (a spoofed status, a misaddressed node).
+                    raise SafetyFault(
+                        f"{self.joint_names[j]}: two different frames 0x{msg.arbitration_id:X} with "
+                        f"sample counter {c} (a second sender on this ID?)"
+                    )
                 if steps == 0 or steps > jf.counter_mod // 2:
                     self.stale_frames += 1  # repeated, or overtaken by a newer frame
                     return 0
             self._counter[j] = c
+            self._last_data[j] = bytes(data)
         # Bus timestamps are epoch seconds on socketcan and virtual; some interfaces
         # count from device start, where only the host's arrival time is meaningful.
         ts = msg.timestamp if abs(msg.timestamp - now) < 5.0 else now
@@ -358,7 +396,10 @@ class CanArm(WallClockPlant):
 
     def _error_frame(self, msg: can.Message) -> None:
         self.error_frames += 1
+        if msg.arbitration_id & CAN_ERR_RESTARTED:
+            self.bus_off = False  # the controller is back on the bus
         if msg.arbitration_id & CAN_ERR_BUSOFF:
+            self.bus_off = True
             raise BusFault(f"bus error: bus-off (error frame 0x{msg.arbitration_id:X})")
         if self.error_frames > self.cfg.watchdog.max_error_frames:
             raise BusFault(
@@ -502,6 +543,16 @@ class CanArm(WallClockPlant):
         send = self.bus.send
         if enable:
             self._last_units = units
+        if self.bus_off:
+            # The controller is off the bus: a send may still be accepted (queued for
+            # after a restart, or on a virtual bus), but no drive gets it, so it is a
+            # send error, never a frame sent. Only enable = 0 is still handed over, for
+            # a restart (restart-ms) to deliver; a queued torque would come late.
+            if not enable:
+                with suppress(can.CanError):
+                    for j in range(self.n_joints):
+                        send(enc(j, units[j], False, self._cmd_counter), 0.0)
+            raise BusFault("bus error: bus-off, frames not delivered")
         frames = self.frames
         stamp = time.time()
         for j in range(self.n_joints):

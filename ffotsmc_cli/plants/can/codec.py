@@ -24,6 +24,8 @@ from ffotsmc_cli.config.types import ConfigError
 
 #: SocketCAN error class bit for bus-off (linux/can/error.h, CAN_ERR_BUSOFF).
 CAN_ERR_BUSOFF = 0x40
+#: ... and for "controller restarted" (CAN_ERR_RESTARTED): back on the bus.
+CAN_ERR_RESTARTED = 0x100
 TWO_PI = 2.0 * math.pi
 
 
