@@ -229,12 +229,12 @@ REFUSED_STARTS = {
 }
 
 
-def check_refused_start(res, log, frames, reason: str) -> None:  # noqa: ANN001
+def check_refused_start(res, log, frames, reason: str, delivered: int = 7) -> None:  # noqa: ANN001
     assert res.status == "safety_stop" and res.reason.startswith(reason), res.reason
     assert res.samples == 0 and log.samples == 0
     assert [f for f in frames if f[2]] == []  # no enable = 1, ever
     assert sorted(j for j, _, enable in frames if not enable) == list(range(7))  # one disable each
-    assert res.timing["hold_frames"] == 0 and res.timing["disable_frames"] == 7
+    assert res.timing["hold_frames"] == 0 and res.timing["disable_frames"] == delivered
     assert "no command had been sent" in log.end["hold"], log.end["hold"]
 
 
@@ -260,7 +260,10 @@ def test_a_bus_error_at_startup_never_enables_a_drive(tmp_path: Path) -> None:
         frames = listener.commands()
         listener.close()
     log = check_log_is_complete(res, tmp_path / "run.mcap")
-    check_refused_start(res, log, frames, "startup: bus error: bus-off")
+    # The enable = 0 set is still handed to the driver (the virtual bus delivers it
+    # to the listener), but after bus-off it is a send error, not 7 frames sent.
+    check_refused_start(res, log, frames, "startup: bus error: bus-off", delivered=0)
+    assert "0 frames), 1 send error(s)" in log.end["hold"], log.end["hold"]
 
 
 def test_bus_off_at_startup_is_an_orderly_stop_through_the_cli(tmp_path: Path) -> None:
