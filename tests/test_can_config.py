@@ -259,15 +259,13 @@ def test_emulate_on_a_non_can_config_is_exit_2() -> None:
 def test_velocity_limit_beyond_what_the_velocity_signal_carries_is_refused(tmp_path: Path) -> None:
     # 22-bit encoders: J{j}_VELOCITY (int16 x 16 counts/s) tops out at 0.785 rad/s,
     # so a 10 rad/s limit could never trip; a reading would sit at the rail.
-    from ffotsmc_cli.plants.can.arm import CanArm
-
-    exp = _parse(can_config().replace("counts_per_rev = 262144", "counts_per_rev = 4194304"), tmp_path)
+    # Refused when the config is read (validate), long before the bus opens.
     with pytest.raises(ConfigError) as err:
-        CanArm(exp.plant, exp.run.sample_time_s)  # refused before the bus opens
+        _parse(can_config().replace("counts_per_rev = 262144", "counts_per_rev = 4194304"), tmp_path)
     msg = str(err.value)
     assert "\n" not in msg
     assert msg.startswith(
-        "plant.safety.velocity_limit[0]: 10 rad/s is 6.67544e+06 counts/s at counts_per_rev 4194304"
+        "exp.toml: plant.safety.velocity_limit[0]: 10 rad/s is 6.67544e+06 counts/s at counts_per_rev 4194304"
     ), msg
     assert "J1_VELOCITY carries [-524288, 524272] counts/s" in msg and "(0.7068 rad/s)" in msg, msg
 
@@ -300,24 +298,29 @@ def test_signal_mapping_is_checked_when_the_codec_is_built(
     tmp_path: Path, case: str, table: str, start: str, words: str
 ) -> None:
     """Not at the first send, inside the loop: a cantools KeyError there, or two
-    joints silently driven by one frame."""
-    from ffotsmc_cli.plants.can.arm import ArmCodec
-
-    exp = _parse(can_config(extra_plant=table), tmp_path)
+    joints silently driven by one frame. Refused when the config is read (validate)."""
     with pytest.raises(ConfigError) as err:
-        ArmCodec.from_config(exp.plant)
+        _parse(can_config(extra_plant=table), tmp_path)
     msg = str(err.value)
-    assert msg.startswith(start) and words in msg and "\n" not in msg, msg
+    assert msg.startswith("exp.toml: " + start) and words in msg and "\n" not in msg, msg
 
 
 def test_unmapped_feedback_signal_is_fine_for_the_loop_not_for_the_emulator(tmp_path: Path) -> None:
     from ffotsmc_cli.plants.can.arm import ArmCodec
     from ffotsmc_cli.plants.can.emulator import Emulator
 
-    exp = _parse(can_config(extra_plant='[plant.signals]\ncounter = ""'), tmp_path)
-    ArmCodec.from_config(exp.plant)  # decoding ignores J{j}_COUNTER: every frame is fresh
+    # Without an in-process emulator the loop decodes the frames fine (J{j}_COUNTER
+    # ignored: every frame is fresh) ...
+    text = can_config(extra_plant='[plant.signals]\ncounter = ""', emulate="in_process = false")
+    exp = _parse(text, tmp_path)
+    ArmCodec.from_config(exp.plant)
+    # ... but the emulated robot cannot encode its frames: standalone it refuses to
+    # start, and in-process the config is refused when read (validate).
     with pytest.raises(ConfigError) as err:
         Emulator.from_config(exp.plant, exp.run.sample_time_s)
+    assert "J1_COUNTER" in str(err.value) and "cannot encode its feedback frame" in str(err.value)
+    with pytest.raises(ConfigError) as err:
+        _parse(can_config(extra_plant='[plant.signals]\ncounter = ""'), tmp_path)
     assert "J1_COUNTER" in str(err.value) and "cannot encode its feedback frame" in str(err.value)
 
 

@@ -54,7 +54,7 @@ def emulate(
     if plant.emulate is None and interface is None and channel is None:
         raise _fail(
             f"{path}: plant.emulate: this config has no [plant.emulate], so its bus "
-            f"({plant.interface} {plant.channel}) is taken to be a real arm's, where the emulator's "
+            f"({plant.interface or 'python-can default'} {plant.channel or ''}) is taken to be a real arm's, where the emulator's "
             "frames would carry the drives' IDs; add [plant.emulate] or give --interface/--channel"
         )
     if duration is not None and not duration > 0:
@@ -66,7 +66,13 @@ def emulate(
         em = Emulator.from_config(plant, exp.run.sample_time_s, interface=interface, channel=chan)
     except ConfigError as exc:
         raise _fail(str(exc)) from None
-    iface = interface or plant.interface
+    from ffotsmc_cli.plants.can.codec import bus_settings
+
+    try:
+        resolved = bus_settings(plant, interface, chan)
+    except ConfigError as exc:
+        raise _fail(str(exc)) from None
+    iface, chan = resolved["interface"], resolved["channel"]
     if iface == "virtual":
         typer.echo(
             "note: the virtual bus only reaches this process; for a bench demo use e.g. "
@@ -74,7 +80,7 @@ def emulate(
             err=True,
         )
     typer.echo(
-        f"emulating {plant.n_joints} joints on {iface} channel {chan if chan is not None else plant.channel} "
+        f"emulating {plant.n_joints} joints on {iface} channel {chan} "
         f"every {em.h * 1e3:g} ms (Ctrl-C stops)",
         err=True,
     )

@@ -58,9 +58,22 @@ class SignalNames(_Model):
     enable: str = "J{j}_ENABLE"
     command_counter: str = "J{j}_CMD_COUNTER"
 
+    @model_validator(mode="after")
+    def _templates(self) -> SignalNames:
+        for key, v in self:
+            try:
+                v.format(j=1, i=0)
+            except (KeyError, IndexError, ValueError, AttributeError) as exc:
+                why = f"unknown field {{{exc.args[0]}}}" if isinstance(exc, KeyError) else str(exc)
+                raise ValueError(
+                    f"plant.signals.{key}: bad template {v!r} ({why}); use {{j}} for the joint number "
+                    "(1-based), {i} for its index, {{ and }} for literal braces"
+                ) from None
+        return self
+
     def for_joint(self, index: int) -> SignalNames:
         """The names of joint ``index`` (0-based), templates filled in."""
-        return SignalNames.model_validate({k: v.format(j=index + 1, i=index) for k, v in self})
+        return SignalNames.model_construct(**{k: v.format(j=index + 1, i=index) for k, v in self})
 
 
 class CanJointConfig(_Model):
@@ -297,9 +310,11 @@ class CanPlantConfig(_Model):
 
     type: Literal["can"]
     #: python-can interface name: socketcan, pcan, kvaser, vector, virtual, ...
-    interface: str = Field(min_length=1)
+    #: Left out: python-can's own configuration (CAN_INTERFACE, ~/.canrc, ...).
+    interface: str | None = Field(None, min_length=1)
     #: python-can channel: "can0", "PCAN_USBBUS1", 0, "ffotsmc" (virtual) ...
-    channel: str | int
+    #: Left out: python-can's own configuration (CAN_CHANNEL, ~/.canrc, ...).
+    channel: str | int | None = None
     #: Bit/s; omitted: the interface's own setting (e.g. socketcan: `ip link`).
     bitrate: int | None = Field(None, gt=0)
     #: Further keyword arguments of can.Bus, exactly as python-can names them.
@@ -373,6 +388,14 @@ class CanPlantConfig(_Model):
                     f"(given: {self.realtime.overrun!r}); the synchronous emulated arm waits for the "
                     "loop's commands, so a skipped release would jump the reference ahead of it"
                 )
+        # What run would refuse before its bus opens, refused now (validate): the
+        # interface, the DBC, the mapping, the limits against the signals.
+        from ffotsmc_cli.plants.can.arm import check_config
+
+        try:
+            check_config(self)
+        except ValueError as exc:  # ConfigError: one line naming the key
+            raise ValueError(str(exc)) from None
         return self
 
     @staticmethod

@@ -69,6 +69,53 @@ class BusFault(SafetyFault):
     """The bus failed: a send/receive error, bus state ERROR, or a bus-off frame."""
 
 
+def check_limits(cfg: CanPlantConfig, codec: ArmCodec, jmap: JointMap) -> None:
+    """The safety limits must fit the DBC's signals at the configured scales (ConfigError):
+    the torque limit the command signal, the velocity limit comfortably inside what the
+    velocity signal carries (a signal that saturates below the limit could never trip it)."""
+    tl = cfg.per_joint(cfg.safety.torque_limit)
+    for j, jf in enumerate(codec.joints):
+        lo, hi = jf.command_range
+        units = jmap.scale[j] * tl[j]
+        if not (lo <= -units and units <= hi):
+            raise ConfigError(
+                f"plant.safety.torque_limit[{j}]: {tl[j]:g} N m is {units:g} drive units "
+                f"(command_scale {jmap.scale[j]:g}), beyond what {jf.names.command} carries "
+                f"[{lo:g}, {hi:g}]"
+            )
+    vl = cfg.per_joint(cfg.safety.velocity_limit)
+    for j, jf in enumerate(codec.joints):
+        if not jf.names.velocity:
+            continue  # differenced positions: no signal to saturate
+        lo, hi = jf.velocity_range
+        carried = min(-lo, hi)  # counts/s, both directions
+        need = vl[j] / jmap.rad_per_count[j]
+        if not need <= VELOCITY_HEADROOM * carried:
+            most = VELOCITY_HEADROOM * max(carried, 0.0) * jmap.rad_per_count[j]
+            raise ConfigError(
+                f"plant.safety.velocity_limit[{j}]: {vl[j]:g} rad/s is {need:.6g} counts/s at "
+                f"counts_per_rev {cfg.joints[j].counts_per_rev:.10g}, but {jf.names.velocity} carries "
+                f"[{lo:g}, {hi:g}] counts/s and the limit must stay below "
+                f"{VELOCITY_HEADROOM:.0%} of that ({most:.4g} rad/s), or a reading saturates "
+                "before it trips"
+            )
+
+
+def check_config(cfg: CanPlantConfig) -> None:
+    """Everything about a CAN plant that can be known without opening its bus (what
+    ``validate`` checks, ConfigError one line): python-can knows the interface (after
+    its own configuration, :func:`~ffotsmc_cli.plants.can.codec.bus_settings`), the DBC
+    reads and has every message and signal the mapping names, the mapping is complete,
+    the limits fit the signals, and an in-process emulated robot can encode its frames."""
+    from ffotsmc_cli.plants.can.codec import bus_settings
+
+    bus_settings(cfg)
+    codec = ArmCodec.from_config(cfg)
+    check_limits(cfg, codec, JointMap(cfg))
+    if cfg.emulate is not None and cfg.emulate.in_process:
+        codec.require_encodable_feedback()
+
+
 class CanArm(WallClockPlant):
     """A CAN arm as a :class:`~ffotsmc_cli.plants.base.WallClockPlant` (module docstring).
 
@@ -87,18 +134,7 @@ class CanArm(WallClockPlant):
         self.map = JointMap(cfg)
         n = self.n_joints
         self._command_limits = [jf.command_range for jf in self.codec.joints]
-        tl = cfg.per_joint(cfg.safety.torque_limit)
-        for j in range(n):
-            lo, hi = self._command_limits[j]
-            units = self.map.scale[j] * tl[j]
-            if not (lo <= -units and units <= hi):
-                sig = self.codec.joints[j].names.command
-                raise ConfigError(
-                    f"plant.safety.torque_limit[{j}]: {tl[j]:g} N m is {units:g} drive units "
-                    f"(command_scale {self.map.scale[j]:g}), beyond what {sig} carries "
-                    f"[{lo:g}, {hi:g}]"
-                )
-        self._check_velocity_signal(cfg)
+        check_limits(cfg, self.codec, self.map)
         self.bus = bus
         self._closed = False
         self._emulator: Any = None
@@ -185,9 +221,12 @@ class CanArm(WallClockPlant):
         return int(np.max(np.asarray(em.plant.delay_samples)))
 
     def log_metadata(self) -> dict[str, str]:
+        from ffotsmc_cli.plants.can.codec import bus_settings
+
+        bus = bus_settings(self.cfg)  # as resolved, python-can's own configuration included
         return {
-            "interface": self.cfg.interface,
-            "channel": str(self.cfg.channel),
+            "interface": str(bus["interface"]),
+            "channel": str(bus["channel"]),
             "emulated": "in-process" if self._emulator is not None else "no",
         }
 
@@ -415,25 +454,6 @@ class CanArm(WallClockPlant):
             return
         if state == can.BusState.ERROR:
             raise BusFault("bus error: the CAN controller reports bus state ERROR")
-
-    def _check_velocity_signal(self, cfg: CanPlantConfig) -> None:
-        """The velocity limit must lie comfortably inside what the velocity signal carries."""
-        vl = cfg.per_joint(cfg.safety.velocity_limit)
-        for j, jf in enumerate(self.codec.joints):
-            if not jf.names.velocity:
-                continue  # differenced positions: no signal to saturate
-            lo, hi = jf.velocity_range
-            carried = min(-lo, hi)  # counts/s, both directions
-            need = vl[j] / self.map.rad_per_count[j]
-            if not need <= VELOCITY_HEADROOM * carried:
-                most = VELOCITY_HEADROOM * max(carried, 0.0) * self.map.rad_per_count[j]
-                raise ConfigError(
-                    f"plant.safety.velocity_limit[{j}]: {vl[j]:g} rad/s is {need:.6g} counts/s at "
-                    f"counts_per_rev {cfg.joints[j].counts_per_rev:.10g}, but {jf.names.velocity} carries "
-                    f"[{lo:g}, {hi:g}] counts/s and the limit must stay below "
-                    f"{VELOCITY_HEADROOM:.0%} of that ({most:.4g} rad/s), or a reading saturates "
-                    "before it trips"
-                )
 
     def stalest(self, now: float) -> tuple[int, float]:
         """(joint, age in s) of the joint whose newest fresh frame is oldest at ``now`` (epoch s)."""

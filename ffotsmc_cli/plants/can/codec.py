@@ -29,21 +29,62 @@ CAN_ERR_RESTARTED = 0x100
 TWO_PI = 2.0 * math.pi
 
 
+def bus_settings(
+    cfg: CanPlantConfig, interface: str | None = None, channel: str | int | None = None
+) -> dict[str, Any]:
+    """The keyword arguments of ``can.Bus`` for the config, without opening anything.
+
+    Where the config (or the override) leaves ``interface`` or ``channel`` out,
+    python-can's own configuration fills them in, as ``can.Bus`` itself would:
+    ``can.rc``, then ``CAN_INTERFACE`` / ``CAN_CHANNEL`` / ``CAN_BITRATE``, then
+    ``~/.canrc``, ``~/.can`` or ``/etc/can.conf`` (``can.util.load_config``, python-can's
+    own code, so both agree by construction). Raises :class:`ConfigError` (one line)
+    for an interface python-can does not know, or none at all.
+    """
+    given: dict[str, Any] = dict(cfg.bus_options)
+    if cfg.bitrate is not None:
+        given["bitrate"] = cfg.bitrate
+    iface = interface or cfg.interface
+    chan = cfg.channel if channel is None else channel
+    if iface is not None:
+        given["interface"] = iface
+    if chan is not None:
+        given["channel"] = chan
+    try:
+        settings = can.util.load_config(config=given)
+    except can.CanInterfaceNotImplementedError:
+        named = given.get("interface")
+        if named is None:
+            raise ConfigError(
+                "plant.interface: not given, and python-can's configuration (can.rc, CAN_INTERFACE, "
+                "~/.canrc, /etc/can.conf) names none"
+            ) from None
+        known = ", ".join(sorted(can.interfaces.VALID_INTERFACES))
+        raise ConfigError(
+            f"plant.interface: python-can has no interface {named!r} (it has: {known})"
+        ) from None
+    except (ValueError, TypeError, OSError) as exc:
+        raise ConfigError(f"plant.interface: python-can's configuration cannot be read: {exc}") from None
+    if settings.get("channel") is None:
+        raise ConfigError(
+            f"plant.channel: not given, and python-can's configuration (CAN_CHANNEL, ~/.canrc) names none "
+            f"for interface {settings['interface']!r}"
+        )
+    return settings
+
+
 def open_bus(
     cfg: CanPlantConfig, interface: str | None = None, channel: str | int | None = None
 ) -> can.BusABC:
-    """``can.Bus`` from the config (interface/channel may be overridden).
+    """``can.Bus`` from the config (interface/channel may be overridden; see :func:`bus_settings`).
 
     Raises :class:`ConfigError` (one line) when the bus cannot be opened: the
     interface is unknown, its driver is missing, or the channel does not exist.
     """
-    kwargs: dict[str, Any] = dict(cfg.bus_options)
-    if cfg.bitrate is not None:
-        kwargs["bitrate"] = cfg.bitrate
-    interface = interface or cfg.interface
-    channel = cfg.channel if channel is None else channel
+    kwargs = bus_settings(cfg, interface, channel)
+    interface, channel = kwargs["interface"], kwargs["channel"]
     try:
-        return can.Bus(interface=interface, channel=channel, **kwargs)
+        return can.Bus(**kwargs)
     except (can.CanError, OSError, ValueError, TypeError, ImportError, NotImplementedError) as exc:
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ConfigError(
