@@ -54,7 +54,8 @@ def emulate(
     if plant.emulate is None and interface is None and channel is None:
         raise _fail(
             f"{path}: plant.emulate: this config has no [plant.emulate], so its bus "
-            f"({plant.interface or 'python-can default'} {plant.channel or ''}) is taken to be a real arm's, where the emulator's "
+            f"({plant.interface or 'python-can default'} {plant.channel or ''}) is taken to be a real "
+            "arm's, where the emulator's "
             "frames would carry the drives' IDs; add [plant.emulate] or give --interface/--channel"
         )
     if duration is not None and not duration > 0:
@@ -80,8 +81,7 @@ def emulate(
             err=True,
         )
     typer.echo(
-        f"emulating {plant.n_joints} joints on {iface} channel {chan} "
-        f"every {em.h * 1e3:g} ms (Ctrl-C stops)",
+        f"emulating {plant.n_joints} joints on {iface} channel {chan} every {em.h * 1e3:g} ms (Ctrl-C stops)",
         err=True,
     )
     try:
