@@ -302,6 +302,47 @@ def _emulate_switch(v: Any) -> Any:
     return v
 
 
+# --- CiA 402 --------------------------------------------------------------------------
+
+
+class Cia402Config(_Model):
+    """[plant.cia402]: CANopen drives of the CiA 402 profile, spoken through python-canopen
+    (``plants/can/cia402.py``; wiring one step by step: docs/can.md section 8)."""
+
+    #: The drives' EDS (relative to the config file); default: the shipped generic
+    #: one, configs/can/cia402-drive.eds.
+    eds: str | None = None
+    #: CANopen node ID of each joint's drive, in joint order; default 1, 2, ...
+    node_ids: list[Annotated[int, Field(ge=1, le=127)]] | None = None
+    #: Producer heartbeat time written to each drive (0x1017, ms).
+    heartbeat_ms: int = Field(20, ge=1, le=10_000)
+    #: No heartbeat from a drive for this long stops the run; default 3 heartbeat times.
+    heartbeat_timeout_s: float | None = Field(None, gt=0, le=60.0)
+    #: Timeout of each SDO transfer of the configuration (s).
+    sdo_timeout_s: float = Field(0.5, gt=0, le=10.0)
+    #: A drive in FAULT at the start: reset it (controlword fault reset) instead of
+    #: refusing to start. Off by default: a drive's fault has a cause.
+    fault_reset: bool = False
+
+    @field_validator("eds")
+    @classmethod
+    def _eds_path(cls, v: str | None, info: ValidationInfo) -> str | None:
+        return None if v is None else existing_file(v, info, "EDS file")
+
+    def eds_path(self) -> str:
+        if self.eds is not None:
+            return self.eds
+        from ffotsmc_cli.config.builtin import configs_dir
+
+        return str(configs_dir() / "can" / "cia402-drive.eds")
+
+    def heartbeat_timeout(self) -> float:
+        return self.heartbeat_timeout_s if self.heartbeat_timeout_s is not None else 3e-3 * self.heartbeat_ms
+
+    def nodes(self, n: int) -> list[int]:
+        return list(self.node_ids) if self.node_ids is not None else list(range(1, n + 1))
+
+
 # --- the plant -----------------------------------------------------------------------
 
 
@@ -319,8 +360,12 @@ class CanPlantConfig(_Model):
     bitrate: int | None = Field(None, gt=0)
     #: Further keyword arguments of can.Bus, exactly as python-can names them.
     bus_options: dict[str, str | int | float | bool] = Field(default_factory=dict)
-    #: The DBC file (relative to the config file).
-    dbc: str = Field(min_length=1)
+    #: How the drives are spoken to: "dbc" (frames of the DBC below) or "cia402"
+    #: (CANopen CiA 402 drives through python-canopen, [plant.cia402]).
+    protocol: Literal["dbc", "cia402"] = "dbc"
+    #: The DBC file (relative to the config file); protocol = "dbc" only.
+    dbc: str | None = Field(None, min_length=1)
+    cia402: Cia402Config | None = None
     signals: SignalNames = Field(default_factory=SignalNames)
     joints: list[CanJointConfig] = Field(min_length=1, max_length=64)
     safety: SafetyConfig
@@ -341,12 +386,29 @@ class CanPlantConfig(_Model):
 
     @field_validator("dbc")
     @classmethod
-    def _dbc_path(cls, v: str, info: ValidationInfo) -> str:
-        return existing_file(v, info, "DBC file")
+    def _dbc_path(cls, v: str | None, info: ValidationInfo) -> str | None:
+        return None if v is None else existing_file(v, info, "DBC file")
 
     @model_validator(mode="after")
     def _check(self) -> CanPlantConfig:
         n = self.n_joints
+        if self.protocol == "dbc":
+            if self.dbc is None:
+                raise ValueError('plant.dbc: required with plant.protocol = "dbc" (the frames\' DBC file)')
+            if self.cia402 is not None:
+                raise ValueError('plant.cia402: only with plant.protocol = "cia402"')
+        else:
+            if self.dbc is not None:
+                raise ValueError(
+                    'plant.dbc: not used with plant.protocol = "cia402" (the EDS is plant.cia402.eds)'
+                )
+            if self.cia402 is None:
+                self.cia402 = Cia402Config()
+            ids = self.cia402.nodes(n)
+            if len(ids) != n or len(set(ids)) != n:
+                raise ValueError(
+                    f"plant.cia402.node_ids: expected {n} distinct node IDs (one per joint), got {ids}"
+                )
         for i, jc in enumerate(self.joints):
             where = f"plant.joints[{i}]"
             if not jc.counts_per_rev > 0:

@@ -13,7 +13,8 @@ and the host's send time of a sent one; ``header.frame_id`` is ``"rx"`` or ``"tx
 8 bytes (classic CAN; ``dlc`` is the frame's real length).
 
 Capture does not block the control loop: the arm only appends each
-``can.Message`` to a list on its receive and send paths (:class:`FrameLog` takes
+``can.Message`` to a list (a deque where a receive thread appends, the CiA 402
+arm's) on its receive and send paths (:class:`FrameLog` takes
 the list from ``CanArm.frames``); the loop drains it into the log after each
 tick's own record, in the slack after the commands went out. Its cost is in
 ``benchmarks/bench_log.py``'s CAN case and docs/can.md. The encoder is
@@ -24,6 +25,7 @@ round trip through ``mcap_ros2``'s decoder is ``tests/test_can_frames.py``.
 from __future__ import annotations
 
 import struct
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -96,7 +98,7 @@ def decode_frame(raw: bytes) -> dict[str, Any]:
 class FrameLog:
     """Drains a plant's captured frames into the run's log (module docstring)."""
 
-    def __init__(self, writer: Any, frames: list[Any]) -> None:
+    def __init__(self, writer: Any, frames: list[Any] | deque[Any]) -> None:
         self._add = writer.add_topic(FRAMES_TOPIC, FRAME_SCHEMA, FRAME_MSGDEF)
         self._frames = frames
         self._seq = 0
@@ -106,7 +108,7 @@ class FrameLog:
     def attach(cls, writer: Any, plant: Any) -> FrameLog | None:
         """A FrameLog for a plant that captures frames (``plant.frames`` a list), else None."""
         frames = getattr(plant, "frames", None)
-        return cls(writer, frames) if isinstance(frames, list) else None
+        return cls(writer, frames) if isinstance(frames, (list, deque)) else None
 
     def drain(self) -> None:
         """Write every frame captured since the last call; the list is emptied.
@@ -115,9 +117,12 @@ class FrameLog:
         frames = self._frames
         if not frames:
             return
+        # A deque is appended to by another thread meanwhile (a receive thread): take
+        # what is there now, leave the rest for the next call.
+        batch = [frames.popleft() for _ in range(len(frames))] if isinstance(frames, deque) else frames
         add, seq, pack = self._add, self._seq, _FRAME.pack
         rx, tx, cdr = _RX, _TX, _CDR_LE
-        for msg in frames:
+        for msg in batch:
             ts = int(msg.timestamp * 1e9)
             data = msg.data
             if len(data) != 8:
@@ -142,7 +147,8 @@ class FrameLog:
             seq += 1
         self.written += seq - self._seq
         self._seq = seq
-        frames.clear()
+        if batch is frames:
+            frames.clear()
 
 
 def export_can(log_path: str | Path, out: str | Path) -> int:

@@ -109,6 +109,11 @@ def check_config(cfg: CanPlantConfig) -> None:
     the limits fit the signals, and an in-process emulated robot can encode its frames."""
     from ffotsmc_cli.plants.can.codec import bus_settings
 
+    if cfg.protocol == "cia402":
+        from ffotsmc_cli.plants.can.cia402 import check_config as check_cia402
+
+        check_cia402(cfg)
+        return
     bus_settings(cfg)
     codec = ArmCodec.from_config(cfg)
     check_limits(cfg, codec, JointMap(cfg))
@@ -190,7 +195,12 @@ class CanArm(WallClockPlant):
         self.frames: list[can.Message] | None = [] if cfg.log_frames else None
 
     @classmethod
-    def from_config(cls, cfg: CanPlantConfig, h: float) -> CanArm:
+    def from_config(cls, cfg: CanPlantConfig, h: float) -> WallClockPlant:  # type: ignore[override]
+        """The arm of ``plant.protocol``: this class (a DBC), or CiA 402 drives (``cia402.py``)."""
+        if cfg.protocol == "cia402":
+            from ffotsmc_cli.plants.can.cia402 import Cia402Arm
+
+            return Cia402Arm(cfg, h)
         return cls(cfg, h)
 
     def connect(self) -> None:
