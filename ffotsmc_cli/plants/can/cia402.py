@@ -389,8 +389,17 @@ class Cia402Arm(WallClockPlant):
         """Wait (at most the watchdog's limit) for every drive's TPDOs answering the last SYNC."""
         if self.bus_error:
             raise PlantFault(self.bus_error)
-        self._all.wait(self.watchdog_s)
+        # In slices of a period, so that a heartbeat that expires meanwhile (a drive
+        # gone silent) or an EMCY ends the wait: health() then stops the run at once.
+        end = time.perf_counter() + self.watchdog_s
+        while not self._all.wait(min(self.h, max(0.0, end - time.perf_counter()))):
+            if time.perf_counter() >= end or self.bus_error or any(self._emcy) or self._heartbeat_lost():
+                break
         return self.x, self.xdot
+
+    def _heartbeat_lost(self) -> bool:
+        now = time.time()
+        return any(now - (n.nmt.timestamp or 0.0) > self.hb_timeout_s for n in self.nodes)
 
     def latest(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         return self.x, self.xdot

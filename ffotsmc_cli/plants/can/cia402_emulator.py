@@ -223,6 +223,9 @@ class Cia402Emulator:
         if self.bus_off:
             return
         self.syncs += 1
+        # The period this SYNC ends: every fault window is judged at its end, so a
+        # drive that falls silent stops its TPDOs and its heartbeat at the same SYNC.
+        self.sample += 1
         t = self.sample * self.h
         for f in list(self._stalls):
             if t >= f.start_s:
@@ -257,11 +260,9 @@ class Cia402Emulator:
                 self.tau[d.j] = self.map.torque(d.j, float(d.target))
             self.plant.apply(self.tau)
             self.steps += 1
-        self.sample += 1
         x, xdot = self.plant.measure()
         if not (np.isfinite(x).all() and np.isfinite(xdot).all()):
             raise RuntimeError("the simulated arm diverged")
-        t = self.sample * self.h
         while self._late and self._late[0][0] <= self.sample:
             _, _, cob, payload = heapq.heappop(self._late)
             self._send(cob, payload)
