@@ -483,6 +483,11 @@ def _one_pass(
         names = list(backend.joint_names)
     finally:
         backend.close()
+    return _fitted(data, pose, amp, duration_s, delay, h, weight, names, notes)
+
+
+def _fitted(data, pose, amp, duration_s, delay, h, weight, names, notes) -> Identification:  # noqa: ANN001
+    """The fit of one pass's record, with notes on saturation and fit quality (both loops)."""
     fits = fit_excitation(data, pose, h, delay, weight)
     sat = data["saturated"] / data["x"].shape[0]
     if sat > 0:
@@ -713,19 +718,5 @@ def _one_pass_wall(
     if res.timing.get("missed_deadlines", 0.0) > 0:
         notes.append(f"{label}: {res.timing['missed_deadlines']:g} missed deadline(s) (see the log's timing)")
     data = {"x": log.data["x"], "tau": log.data["tau"], "excitation": exc, "saturated": pid.saturated}
-    fits = fit_excitation(data, pose, h, delay, weight)
-    sat = data["saturated"] / x.shape[0]
-    if sat > 0:
-        notes.append(f"torque limit reached in {100 * sat:.2f} % of the samples")
     notes.append(f"{label} logged to {path}")
-    return Identification(
-        pose=pose,
-        amplitude=amp,
-        duration_s=duration_s,
-        delay_samples=delay,
-        h=h,
-        fits=fits,
-        joint_names=names,
-        saturated_fraction=sat,
-        notes=notes,
-    )
+    return _fitted(data, pose, amp, duration_s, delay, h, weight, names, notes)

@@ -69,6 +69,17 @@ class BusFault(SafetyFault):
     """The bus failed: a send/receive error, bus state ERROR, or a bus-off frame."""
 
 
+def stop_emulator(em: Any) -> str:
+    """Stop an in-process emulator (DBC or CiA 402), if any; its error ('' if none)."""
+    if em is None:
+        return ""
+    try:
+        em.stop()
+    except Exception as exc:  # noqa: BLE001 - the log must still close
+        em.stats.error = em.stats.error or f"{type(exc).__name__}: {exc}"
+    return em.stats.error
+
+
 def check_limits(cfg: CanPlantConfig, codec: ArmCodec, jmap: JointMap) -> None:
     """The safety limits must fit the DBC's signals at the configured scales (ConfigError):
     the torque limit the command signal, the velocity limit comfortably inside what the
@@ -316,14 +327,7 @@ class CanArm(WallClockPlant):
 
     def halt(self) -> str:
         """Stop the in-process emulated robot, if any; return its error ('' if none)."""
-        em = self._emulator
-        if em is None:
-            return ""
-        try:
-            em.stop()
-        except Exception as exc:  # noqa: BLE001 - the log must still close
-            em.stats.error = em.stats.error or f"{type(exc).__name__}: {exc}"
-        return em.stats.error
+        return stop_emulator(self._emulator)
 
     # Feedback --------------------------------------------------------------------------
 

@@ -501,14 +501,10 @@ class Cia402Arm(WallClockPlant):
         return float(em.plant.torque_weight) if em is not None else 0.5
 
     def halt(self) -> str:
-        em = self._emulator
-        if em is None:
-            return ""
-        try:
-            em.stop()
-        except Exception as exc:  # noqa: BLE001 - the log must still close
-            em.error = em.error or f"{type(exc).__name__}: {exc}"
-        return em.error
+        """Stop the in-process emulated drives, if any; return their error ('' if none)."""
+        from ffotsmc_cli.plants.can.arm import stop_emulator
+
+        return stop_emulator(self._emulator)
 
     def close(self) -> None:
         if self._closed:
