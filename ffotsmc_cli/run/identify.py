@@ -444,7 +444,6 @@ def _one_pass(
     delay,  # noqa: ANN001
     gains,
 ) -> Identification:  # noqa: ANN001
-    from ffotsmc_cli.config.types import ConfigError
     from ffotsmc_cli.run.setup import make_lockstep_plant
 
     h = exp.run.sample_time_s
@@ -453,23 +452,7 @@ def _one_pass(
     try:
         limits = backend.joint_limits()
         if limits is not None:
-            lo, hi = limits
-            out = (pose < lo) | (pose > hi)
-            if out.any():
-                j = int(np.argmax(out))
-                raise ConfigError(
-                    f"--pose: joint {j + 1} at {math.degrees(pose[j]):.2f} deg is outside its limits "
-                    f"[{math.degrees(lo[j]):.1f}, {math.degrees(hi[j]):.1f}] deg"
-                )
-            # Keep 5 deg away from the limits.
-            room = np.minimum(pose - lo, hi - pose) - math.radians(5.0)
-            shrink = amp > room
-            if shrink.any():
-                amp = np.minimum(amp, np.maximum(room, 0.0))
-                notes.append(
-                    "amplitude reduced near the joint limits on joints "
-                    + ", ".join(str(j + 1) for j in np.nonzero(shrink)[0])
-                )
+            amp = _inside(pose, amp, limits[0], limits[1], "its limits", notes)
         lim = backend.torque_limit
         if lim is None and exp.controller.torque_limit is not None:
             lim = gains.torque_limit
@@ -529,6 +512,26 @@ def _wall_clock(exp) -> bool:  # noqa: ANN001
         return False
 
 
+def _inside(pose, amp, lo, hi, what: str, notes: list[str]):  # noqa: ANN001, ANN202
+    """The pose must lie inside [lo, hi] (ConfigError); the amplitude is cut to keep
+    5 deg away from both (noted)."""
+    from ffotsmc_cli.config.types import ConfigError
+
+    out = (pose < lo) | (pose > hi)
+    if out.any():
+        j = int(np.argmax(out))
+        raise ConfigError(
+            f"--pose: joint {j + 1} at {math.degrees(pose[j]):.2f} deg is outside {what} "
+            f"[{math.degrees(lo[j]):.1f}, {math.degrees(hi[j]):.1f}] deg"
+        )
+    room = np.minimum(pose - lo, hi - pose) - math.radians(5.0)
+    shrink = np.nonzero(amp > room)[0]
+    if shrink.size:
+        amp = np.minimum(amp, np.maximum(room, 0.0))
+        notes.append("amplitude reduced near the limits on joints " + ", ".join(str(j + 1) for j in shrink))
+    return amp
+
+
 def wall_excitation(
     exp,  # noqa: ANN001
     pose: NDArray[np.float64],
@@ -544,7 +547,6 @@ def wall_excitation(
     (one-line ConfigError) before any bus is opened. Returns x, xd, xdd, the
     excitation slice, the amplitude used and notes.
     """
-    from ffotsmc_cli.config.types import ConfigError
     from ffotsmc_cli.run.safety import check_reference
     from ffotsmc_cli.run.setup import make_trajectory
 
@@ -553,19 +555,7 @@ def wall_excitation(
     lo = np.array(plant.per_joint(s.position_min))
     hi = np.array(plant.per_joint(s.position_max))
     notes: list[str] = []
-    out = (pose < lo) | (pose > hi)
-    if out.any():
-        j = int(np.argmax(out))
-        raise ConfigError(
-            f"--pose: joint {j + 1} at {math.degrees(pose[j]):.2f} deg is outside plant.safety's "
-            f"[{math.degrees(lo[j]):.1f}, {math.degrees(hi[j]):.1f}] deg"
-        )
-    room = np.minimum(pose - lo, hi - pose) - math.radians(5.0)
-    if (amp > room).any():
-        shrink = np.nonzero(amp > room)[0]
-        amp = np.minimum(amp, np.maximum(room, 0.0))
-        joints = ", ".join(str(j + 1) for j in shrink)
-        notes.append(f"amplitude reduced near the position limits on joints {joints}")
+    amp = _inside(pose, amp, lo, hi, "plant.safety's", notes)
     q0 = np.asarray(make_trajectory(exp).sample(0.0)[0], dtype=np.float64)
     x, xd, xdd, exc = excitation_reference(q0, pose, amp, duration_s, h)
     # ... and back to where it started, at rest, so that the arm ends where it began.
