@@ -584,6 +584,13 @@ class LogWriter:
             raise ValueError("log already finished")
         self._mcap.add(channel, int(log_time_ns), sequence & 0xFFFFFFFF, payload)
 
+    def add_topic(self, topic: str, schema_name: str, msgdef: str) -> Any:
+        """:meth:`add_channel` for a ros2msg/CDR topic, returning its
+        ``add(log_time_ns, sequence, cdr_bytes)`` (e.g. ``logs/can_frames.py``'s raw CAN frames)."""
+        import functools
+
+        return functools.partial(self._mcap.add, self.add_channel(topic, schema_name, msgdef))
+
     def finish(self, status: str, reason: str = "", extra: dict[str, Any] | None = None) -> None:
         """Write how the run ended and close the file (idempotent)."""
         if self._closed:

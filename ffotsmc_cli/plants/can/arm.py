@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 import time
+from contextlib import suppress
 from typing import Any
 
 import can
@@ -53,7 +54,7 @@ from ffotsmc_cli.config.types import ConfigError
 from ffotsmc_cli.plants.base import PlantFault, WallClockPlant
 from ffotsmc_cli.plants.can.codec import ArmCodec, JointMap, open_bus  # noqa: F401 - re-exported
 
-from ffotsmc_cli.plants.can.codec import CAN_ERR_BUSOFF, TWO_PI  # noqa: E402, F401
+from ffotsmc_cli.plants.can.codec import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, TWO_PI  # noqa: E402, F401
 
 #: safety.velocity_limit must stay below this fraction of what the velocity signal
 #: carries, so that a reading over the limit is still a number and not the rail.
@@ -66,6 +67,69 @@ class SafetyFault(PlantFault):
 
 class BusFault(SafetyFault):
     """The bus failed: a send/receive error, bus state ERROR, or a bus-off frame."""
+
+
+def stop_emulator(em: Any) -> str:
+    """Stop an in-process emulator (DBC or CiA 402), if any; its error ('' if none)."""
+    if em is None:
+        return ""
+    try:
+        em.stop()
+    except Exception as exc:  # noqa: BLE001 - the log must still close
+        em.stats.error = em.stats.error or f"{type(exc).__name__}: {exc}"
+    return em.stats.error
+
+
+def check_limits(cfg: CanPlantConfig, codec: ArmCodec, jmap: JointMap) -> None:
+    """The safety limits must fit the DBC's signals at the configured scales (ConfigError):
+    the torque limit the command signal, the velocity limit comfortably inside what the
+    velocity signal carries (a signal that saturates below the limit could never trip it)."""
+    tl = cfg.per_joint(cfg.safety.torque_limit)
+    for j, jf in enumerate(codec.joints):
+        lo, hi = jf.command_range
+        units = jmap.scale[j] * tl[j]
+        if not (lo <= -units and units <= hi):
+            raise ConfigError(
+                f"plant.safety.torque_limit[{j}]: {tl[j]:g} N m is {units:g} drive units "
+                f"(command_scale {jmap.scale[j]:g}), beyond what {jf.names.command} carries "
+                f"[{lo:g}, {hi:g}]"
+            )
+    vl = cfg.per_joint(cfg.safety.velocity_limit)
+    for j, jf in enumerate(codec.joints):
+        if not jf.names.velocity:
+            continue  # differenced positions: no signal to saturate
+        lo, hi = jf.velocity_range
+        carried = min(-lo, hi)  # counts/s, both directions
+        need = vl[j] / jmap.rad_per_count[j]
+        if not need <= VELOCITY_HEADROOM * carried:
+            most = VELOCITY_HEADROOM * max(carried, 0.0) * jmap.rad_per_count[j]
+            raise ConfigError(
+                f"plant.safety.velocity_limit[{j}]: {vl[j]:g} rad/s is {need:.6g} counts/s at "
+                f"counts_per_rev {cfg.joints[j].counts_per_rev:.10g}, but {jf.names.velocity} carries "
+                f"[{lo:g}, {hi:g}] counts/s and the limit must stay below "
+                f"{VELOCITY_HEADROOM:.0%} of that ({most:.4g} rad/s), or a reading saturates "
+                "before it trips"
+            )
+
+
+def check_config(cfg: CanPlantConfig) -> None:
+    """Everything about a CAN plant that can be known without opening its bus (what
+    ``validate`` checks, ConfigError one line): python-can knows the interface (after
+    its own configuration, :func:`~ffotsmc_cli.plants.can.codec.bus_settings`), the DBC
+    reads and has every message and signal the mapping names, the mapping is complete,
+    the limits fit the signals, and an in-process emulated robot can encode its frames."""
+    from ffotsmc_cli.plants.can.codec import bus_settings
+
+    if cfg.protocol == "cia402":
+        from ffotsmc_cli.plants.can.cia402 import check_config as check_cia402
+
+        check_cia402(cfg)
+        return
+    bus_settings(cfg)
+    codec = ArmCodec.from_config(cfg)
+    check_limits(cfg, codec, JointMap(cfg))
+    if cfg.emulate is not None and cfg.emulate.in_process:
+        codec.require_encodable_feedback()
 
 
 class CanArm(WallClockPlant):
@@ -86,18 +150,7 @@ class CanArm(WallClockPlant):
         self.map = JointMap(cfg)
         n = self.n_joints
         self._command_limits = [jf.command_range for jf in self.codec.joints]
-        tl = cfg.per_joint(cfg.safety.torque_limit)
-        for j in range(n):
-            lo, hi = self._command_limits[j]
-            units = self.map.scale[j] * tl[j]
-            if not (lo <= -units and units <= hi):
-                sig = self.codec.joints[j].names.command
-                raise ConfigError(
-                    f"plant.safety.torque_limit[{j}]: {tl[j]:g} N m is {units:g} drive units "
-                    f"(command_scale {self.map.scale[j]:g}), beyond what {sig} carries "
-                    f"[{lo:g}, {hi:g}]"
-                )
-        self._check_velocity_signal(cfg)
+        check_limits(cfg, self.codec, self.map)
         self.bus = bus
         self._closed = False
         self._emulator: Any = None
@@ -136,13 +189,29 @@ class CanArm(WallClockPlant):
         self.frames_rx = 0
         self.stale_frames = 0
         self.bad_frames = 0
+        #: Frames with a joint's feedback number but the other ID format (extended
+        #: against standard): another node's, ignored and counted.
+        self.foreign_frames = 0
+        self._fb_extended = [bool(jf.feedback.is_extended_frame) for jf in self.codec.joints]
+        self._last_data: list[bytes] = [b""] * n
+        #: The controller went bus-off (an error frame said so) and has not been
+        #: restarted since: what is handed to the driver now reaches no drive.
+        self.bus_off = False
         self.error_frames = 0
         self.frames_tx = 0
         self._fault_code = [jf.fault_code for jf in self.codec.joints]
         self._poll_no = 0
+        #: Every frame received and sent, in order, until the run's log drains it
+        #: (``logs/can_frames.py``); None with ``plant.log_frames = false``.
+        self.frames: list[can.Message] | None = [] if cfg.log_frames else None
 
     @classmethod
-    def from_config(cls, cfg: CanPlantConfig, h: float) -> CanArm:
+    def from_config(cls, cfg: CanPlantConfig, h: float) -> WallClockPlant:  # type: ignore[override]
+        """The arm of ``plant.protocol``: this class (a DBC), or CiA 402 drives (``cia402.py``)."""
+        if cfg.protocol == "cia402":
+            from ffotsmc_cli.plants.can.cia402 import Cia402Arm
+
+            return Cia402Arm(cfg, h)
         return cls(cfg, h)
 
     def connect(self) -> None:
@@ -155,10 +224,30 @@ class CanArm(WallClockPlant):
 
             self._emulator = Emulator.from_config(self.cfg, self.h)
 
+    @property
+    def torque_weight(self) -> float:  # type: ignore[override]
+        """Of the simulated arm behind an in-process emulator (its physics decide how a
+        held torque shows in the positions, ``run/identify.py``); 1/2, continuous
+        physics, for a real arm."""
+        em = self._emulator
+        return float(em.plant.torque_weight) if em is not None else 0.5
+
+    @property
+    def delay_samples(self) -> int:  # type: ignore[override]
+        """Measurement delay the identification assumes: the emulated arm's own (the
+        synchronous drives add none), 0 for a real arm (give ``identify --delay``)."""
+        em = self._emulator
+        if em is None or em.clock != "sync":
+            return 0
+        return int(np.max(np.asarray(em.plant.delay_samples)))
+
     def log_metadata(self) -> dict[str, str]:
+        from ffotsmc_cli.plants.can.codec import bus_settings
+
+        bus = bus_settings(self.cfg)  # as resolved, python-can's own configuration included
         return {
-            "interface": self.cfg.interface,
-            "channel": str(self.cfg.channel),
+            "interface": str(bus["interface"]),
+            "channel": str(bus["channel"]),
             "emulated": "in-process" if self._emulator is not None else "no",
         }
 
@@ -229,20 +318,16 @@ class CanArm(WallClockPlant):
     def counters(self) -> dict[str, float]:
         return {
             "frames_rx": float(self.frames_rx),
+            "frames_tx": float(self.frames_tx),
             "stale_frames": float(self.stale_frames),
+            "foreign_frames": float(self.foreign_frames),
+            "bad_frames": float(self.bad_frames),
             "error_frames": float(self.error_frames),
         }
 
     def halt(self) -> str:
         """Stop the in-process emulated robot, if any; return its error ('' if none)."""
-        em = self._emulator
-        if em is None:
-            return ""
-        try:
-            em.stop()
-        except Exception as exc:  # noqa: BLE001 - the log must still close
-            em.stats.error = em.stats.error or f"{type(exc).__name__}: {exc}"
-        return em.stats.error
+        return stop_emulator(self._emulator)
 
     # Feedback --------------------------------------------------------------------------
 
@@ -254,6 +339,8 @@ class CanArm(WallClockPlant):
         recv = self.bus.recv
         ids = self.codec.feedback_ids
         psf = self.polls_since_fresh
+        frames = self.frames
+        fb_ext = self._fb_extended
         for j in range(self.n_joints):
             psf[j] += 1
         fresh = 0
@@ -267,12 +354,18 @@ class CanArm(WallClockPlant):
             if msg is None:
                 break
             wait = 0.0
+            if frames is not None:
+                frames.append(msg)
             if msg.is_error_frame:
                 self._error_frame(msg)
                 continue
             j = ids.get(msg.arbitration_id)
             if j is None:
                 continue  # other traffic on the bus (our own commands, other nodes)
+            if msg.is_extended_id is not fb_ext[j]:
+                # Same number, other frame: 0x183 extended is not 0x183 standard.
+                self.foreign_frames += 1
+                continue
             fresh += self._feedback(j, msg, now)
         if self._extrapolate and fresh < self.n_joints:
             # A missing frame: the joint has moved on meanwhile (see WatchdogConfig),
@@ -293,21 +386,42 @@ class CanArm(WallClockPlant):
         jf = self.codec.joints[j]
         nm = jf.names
         self.frames_rx += 1
-        try:
-            sig = jf.feedback.decode(msg.data, decode_choices=False)
-        except Exception:  # noqa: BLE001 - a malformed frame is counted; the watchdog decides
+        data = msg.data
+        if len(data) != jf.feedback.length:
+            # The drive's frame has the DBC's length; another length on its ID is
+            # another sender or another DBC: its values cannot be trusted either way.
             self.bad_frames += 1
-            return 0
+            raise SafetyFault(
+                f"{self.joint_names[j]}: frame 0x{msg.arbitration_id:X} with {len(data)} data bytes, "
+                f"but {jf.feedback.name} has {jf.feedback.length} (a second sender on this ID, "
+                "or the wrong DBC?)"
+            )
+        try:
+            sig = jf.feedback.decode(data, decode_choices=False)
+        except Exception as exc:  # noqa: BLE001 - cantools raises many kinds
+            self.bad_frames += 1
+            raise SafetyFault(
+                f"{self.joint_names[j]}: frame 0x{msg.arbitration_id:X} does not decode as "
+                f"{jf.feedback.name}: {type(exc).__name__}"
+            ) from None
         steps = 1
         if jf.counter_mod:
             c = int(sig[nm.counter])
             last = self._counter[j]
             if last is not None:
                 steps = (c - last) % jf.counter_mod
+                if steps == 0 and data != self._last_data[j]:
+                    # One drive never sends two different frames for one sample: a
+                    # second sender on its ID (a spoofed status, a misaddressed node).
+                    raise SafetyFault(
+                        f"{self.joint_names[j]}: two different frames 0x{msg.arbitration_id:X} with "
+                        f"sample counter {c} (a second sender on this ID?)"
+                    )
                 if steps == 0 or steps > jf.counter_mod // 2:
                     self.stale_frames += 1  # repeated, or overtaken by a newer frame
                     return 0
             self._counter[j] = c
+            self._last_data[j] = bytes(data)
         # Bus timestamps are epoch seconds on socketcan and virtual; some interfaces
         # count from device start, where only the host's arrival time is meaningful.
         ts = msg.timestamp if abs(msg.timestamp - now) < 5.0 else now
@@ -335,7 +449,10 @@ class CanArm(WallClockPlant):
 
     def _error_frame(self, msg: can.Message) -> None:
         self.error_frames += 1
+        if msg.arbitration_id & CAN_ERR_RESTARTED:
+            self.bus_off = False  # the controller is back on the bus
         if msg.arbitration_id & CAN_ERR_BUSOFF:
+            self.bus_off = True
             raise BusFault(f"bus error: bus-off (error frame 0x{msg.arbitration_id:X})")
         if self.error_frames > self.cfg.watchdog.max_error_frames:
             raise BusFault(
@@ -351,25 +468,6 @@ class CanArm(WallClockPlant):
             return
         if state == can.BusState.ERROR:
             raise BusFault("bus error: the CAN controller reports bus state ERROR")
-
-    def _check_velocity_signal(self, cfg: CanPlantConfig) -> None:
-        """The velocity limit must lie comfortably inside what the velocity signal carries."""
-        vl = cfg.per_joint(cfg.safety.velocity_limit)
-        for j, jf in enumerate(self.codec.joints):
-            if not jf.names.velocity:
-                continue  # differenced positions: no signal to saturate
-            lo, hi = jf.velocity_range
-            carried = min(-lo, hi)  # counts/s, both directions
-            need = vl[j] / self.map.rad_per_count[j]
-            if not need <= VELOCITY_HEADROOM * carried:
-                most = VELOCITY_HEADROOM * max(carried, 0.0) * self.map.rad_per_count[j]
-                raise ConfigError(
-                    f"plant.safety.velocity_limit[{j}]: {vl[j]:g} rad/s is {need:.6g} counts/s at "
-                    f"counts_per_rev {cfg.joints[j].counts_per_rev:.10g}, but {jf.names.velocity} carries "
-                    f"[{lo:g}, {hi:g}] counts/s and the limit must stay below "
-                    f"{VELOCITY_HEADROOM:.0%} of that ({most:.4g} rad/s), or a reading saturates "
-                    "before it trips"
-                )
 
     def stalest(self, now: float) -> tuple[int, float]:
         """(joint, age in s) of the joint whose newest fresh frame is oldest at ``now`` (epoch s)."""
@@ -479,8 +577,21 @@ class CanArm(WallClockPlant):
         send = self.bus.send
         if enable:
             self._last_units = units
+        if self.bus_off:
+            # The controller is off the bus: a send may still be accepted (queued for
+            # after a restart, or on a virtual bus), but no drive gets it, so it is a
+            # send error, never a frame sent. Only enable = 0 is still handed over, for
+            # a restart (restart-ms) to deliver; a queued torque would come late.
+            if not enable:
+                with suppress(can.CanError):
+                    for j in range(self.n_joints):
+                        send(enc(j, units[j], False, self._cmd_counter), 0.0)
+            raise BusFault("bus error: bus-off, frames not delivered")
+        frames = self.frames
+        stamp = time.time()
         for j in range(self.n_joints):
             msg = enc(j, units[j], enable, self._cmd_counter)
+            msg.timestamp, msg.is_rx = stamp, False
             try:
                 send(msg, 0.0)  # never block the loop on a full transmit queue
             except can.CanError as exc:
@@ -488,6 +599,8 @@ class CanArm(WallClockPlant):
                     self.commanded = True  # some drives got this set
                 raise BusFault(f"bus error: send failed ({self.joint_names[j]}): {exc}") from None
             self.frames_tx += 1
+            if frames is not None:
+                frames.append(msg)
         if enable:
             self.commanded = True
 
