@@ -1,5 +1,6 @@
-"""Config models of the simulated 7-DOF arm (``[plant] type = "pybullet"``) and of
-file-based trajectories (``[trajectory] type = "waypoints"`` / ``"csv"``).
+"""Config models of the simulated 7-DOF arm: the keys both engines share
+(:class:`UrdfArmConfig`, with ``[plant.actuator]``) and ``[plant] type = "pybullet"``;
+``config/mujoco.py`` adds ``type = "mujoco"`` on the same base.
 
 Where the actuator defaults come from is written down in ``docs/sim-iiwa.md``;
 the short reason stands beside each default below. Per-joint lists of the plant
@@ -62,8 +63,9 @@ class ActuatorConfig(_Model):
     """
 
     #: Reflected rotor inertia N^2 J_rotor (kg m^2), added to the diagonal of the
-    #: mass matrix. PyBullet has no armature; the backend adds it exactly through
-    #: the mass matrix each step (see backends/pybullet_sim.py). Estimate: the
+    #: mass matrix. PyBullet has no armature; its plant adds it exactly through
+    #: the mass matrix each step (plants/pybullet.py); MuJoCo's is
+    #: ``dof_armature`` (plants/mujoco.py). Estimate: the
     #: paper's wrist Mo (0.057-0.064, Section 2.1) is almost pure rotor inertia,
     #: and larger motors on the proximal joints scale it up.
     rotor_inertia: NonNegativeList = Field(default_factory=lambda: [0.2, 0.2, 0.1, 0.1, 0.06, 0.06, 0.06])
@@ -101,10 +103,11 @@ class ActuatorConfig(_Model):
             _check_len(f"{prefix}.{name}", value, n)
 
 
-class PyBulletPlantConfig(_Model):
-    """[plant] type = "pybullet": a URDF arm in PyBullet, torque-controlled at h."""
+class UrdfArmConfig(_Model):
+    """The keys every simulated URDF arm shares (``pybullet``, ``mujoco``): the robot,
+    its start, gravity, physics sub-steps and the actuator model. Each engine's
+    table adds ``type`` and its own settings."""
 
-    type: Literal["pybullet"]
     #: URDF file, relative to this config, or ``pybullet_data:<path>``.
     urdf: str = Field(DEFAULT_URDF, validate_default=True)
     #: The actuated joints, in controller order. Default: the iiwa's seven joints
@@ -124,14 +127,9 @@ class PyBulletPlantConfig(_Model):
     #: doubled high-frequency gain makes the fractional terminal variants
     #: limit-cycle on the iiwa's coupled joints 1 and 3. Measured: 2 and 4
     #: sub-steps give the same ranking on every row of the MAE table
-    #: (docs/sim-iiwa.md).
+    #: (docs/sim-iiwa.md). MuJoCo's Euler and implicitfast integrators have the
+    #: same first-period response.
     substeps: int = Field(2, ge=1, le=100)
-    #: Control periods between rebuilds of the actuator model's matrices from
-    #: the mass matrix (1 = every period; see backends/pybullet_sim.py). 10 =
-    #: 20 ms, over which M(q) changes too little to move any MAE by 1 %.
-    mass_matrix_period: int = Field(10, ge=1, le=1000)
-    #: Open the PyBullet GUI (needs a display); ``ffotsmc run --gui`` sets it.
-    gui: bool = False
     actuator: ActuatorConfig = Field(default_factory=ActuatorConfig)
 
     @field_validator("urdf")
@@ -160,7 +158,7 @@ class PyBulletPlantConfig(_Model):
         return len(self.joint_names) if self.joint_names else 7
 
     @model_validator(mode="after")
-    def _lengths(self) -> PyBulletPlantConfig:
+    def _lengths(self) -> UrdfArmConfig:
         n = self.n_joints
         if len(self.end_effector_offset_m) != 3:
             raise ValueError(
@@ -170,3 +168,15 @@ class PyBulletPlantConfig(_Model):
         _check_len("plant.initial_position", self.initial_position, n)
         self.actuator.check_lengths(n)
         return self
+
+
+class PyBulletPlantConfig(UrdfArmConfig):
+    """[plant] type = "pybullet": a URDF arm in PyBullet, torque-controlled at h."""
+
+    type: Literal["pybullet"]
+    #: Control periods between rebuilds of the actuator model's matrices from
+    #: the mass matrix (1 = every period; see plants/pybullet.py). 10 =
+    #: 20 ms, over which M(q) changes too little to move any MAE by 1 %.
+    mass_matrix_period: int = Field(10, ge=1, le=1000)
+    #: Open the PyBullet GUI (needs a display); ``ffotsmc run --gui`` sets it.
+    gui: bool = False

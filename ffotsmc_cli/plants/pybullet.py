@@ -16,7 +16,6 @@ where b = C qd + G is what ``calculateInverseDynamics(q, qd, 0)`` returns
 
 Actuator model, per joint j (see docs/sim-iiwa.md for the defaults)
 --------------------------------------------------------------------
-* torque limit: the commanded torque is clipped to +-torque_limit_j;
 * reflected rotor inertia Ja_j (N^2 J_rotor), viscous friction cv_j and
   Coulomb friction Fc_j. PyBullet has no armature, and adding Ja to a link's
   inertia would be wrong (it would also load every joint upstream and couple
@@ -43,13 +42,9 @@ Actuator model, per joint j (see docs/sim-iiwa.md for the defaults)
   mass matrix, one 7 x 7 inverse) every ``mass_matrix_period`` control
   periods, since M changes little in 20 ms (the docs give the measured effect).
   With Ja = cv = Fc = 0 none of this runs and tau goes to PyBullet directly.
-* encoder: positions are quantised to counts_per_rev per joint revolution;
-  the velocity is the backward difference of the quantised positions, as a
-  drive without a tachometer computes it;
-* measurement delay: ``measure()`` at tick k returns the reading of tick
-  k - delay_j. ``end_effector()`` returns the true (unquantised) end-effector
-  position of the same instant (the largest delay, if they differ), so the
-  Cartesian rows of a table describe the same samples as the joint rows.
+* torque limit, encoder (quantisation, backward-difference velocity) and
+  measurement delay: the model both simulated arms share,
+  ``plants/arm_model.py`` (:class:`~ffotsmc_cli.plants.arm_model.SimulatedArm`).
 
 Forward kinematics of a whole trajectory runs on a second DIRECT client with
 the same URDF, so it never disturbs the simulation.
@@ -58,7 +53,6 @@ the same URDF, so it never disturbs the simulation.
 from __future__ import annotations
 
 import contextlib
-import json
 import math
 import os
 import time
@@ -69,7 +63,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ffotsmc_cli.config.types import ConfigError
-from ffotsmc_cli.plants.base import KINEMATICS, Plant
+from ffotsmc_cli.plants.arm_model import SimulatedArm, arm_kwargs
 
 
 def _import_pybullet():  # noqa: ANN202
@@ -93,10 +87,6 @@ def _import_pybullet():  # noqa: ANN202
 
 p = _import_pybullet()
 
-#: Stand-in resolution for "no quantisation" (counts_per_rev = 0): 2^50 counts per
-#: revolution, 5.6e-15 rad, below what a float64 angle of order 1 resolves anyway.
-_IDEAL_COUNTS = float(2**50)
-
 
 def _load(client: int, urdf: str) -> int:
     try:
@@ -105,10 +95,8 @@ def _load(client: int, urdf: str) -> int:
         raise ConfigError(f"plant.urdf: PyBullet cannot load {urdf}: {exc}") from None
 
 
-class PyBulletArm(Plant):
+class PyBulletArm(SimulatedArm):
     """A URDF arm as a lock-step :class:`~ffotsmc_cli.plants.base.Plant` (see module docstring)."""
-
-    capabilities = frozenset({KINEMATICS})
 
     def __init__(
         self,
@@ -168,19 +156,7 @@ class PyBulletArm(Plant):
                 delay_samples,
                 mass_matrix_period,
             )
-            q0 = (
-                np.zeros(n)
-                if initial_position is None
-                else np.broadcast_to(np.asarray(initial_position, dtype=np.float64), (n,)).copy()
-            )
-            out = (q0 < self.position_min) | (q0 > self.position_max)
-            if out.any():
-                j = int(np.argmax(out))
-                raise ConfigError(
-                    f"plant.initial_position: joint {j + 1} ({self.joint_names[j]}) at {q0[j]:.6g} rad is "
-                    f"outside the URDF limits [{self.position_min[j]:.6g}, {self.position_max[j]:.6g}]"
-                )
-            self.reset(q0)
+            self.reset(self._initial_position(initial_position))
         except BaseException:
             self.close()
             raise
@@ -259,33 +235,16 @@ class PyBulletArm(Plant):
         delay_samples,
         mass_matrix_period,
     ) -> None:  # noqa: ANN001
-        def vec(v, name, dtype=np.float64):  # noqa: ANN001, ANN202
-            a = np.asarray(v, dtype=dtype)
-            a = np.broadcast_to(a, (n,)).copy() if a.ndim == 0 or a.size == 1 else a.copy()
-            if a.shape != (n,):
-                raise ValueError(f"{name}: expected {n} values, got {a.size}")
-            return a
-
-        self.rotor_inertia = vec(rotor_inertia, "rotor_inertia")
-        self.viscous = vec(viscous, "viscous")
-        self.coulomb = vec(coulomb, "coulomb")
-        self.torque_limit = vec(torque_limit, "torque_limit")
-        self.counts_per_rev = vec(counts_per_rev, "counts_per_rev", np.int64)
-        self.delay_samples = vec(delay_samples, "delay_samples", np.int64)
-        if np.any(self.rotor_inertia < 0) or np.any(self.viscous < 0) or np.any(self.coulomb < 0):
-            raise ValueError("rotor_inertia, viscous and coulomb must be >= 0")
-        if (
-            np.any(self.torque_limit <= 0)
-            or np.any(self.counts_per_rev < 0)
-            or np.any(self.delay_samples < 0)
-        ):
-            raise ValueError("torque_limit must be > 0, counts_per_rev and delay_samples >= 0")
+        # z = [b | tau_c | qd]: one matrix product of it gives the plant torque; the
+        # drive of the shared model writes the limited torque tau_c into it.
+        self._z = np.zeros(3 * n)
+        self._init_model(
+            rotor_inertia, viscous, coulomb, torque_limit, counts_per_rev, delay_samples, self._z[n : 2 * n]
+        )
         if mass_matrix_period < 1:
             raise ValueError(f"mass_matrix_period must be >= 1, got {mass_matrix_period}")
         self.mass_matrix_period = int(mass_matrix_period)
         self._refresh_every = self.mass_matrix_period * int(self.substeps)
-        self._hi = self.torque_limit.copy()
-        self._lo = -self.torque_limit
         self._neg_coulomb = -self.coulomb
         self._modelled = bool(
             np.any(self.rotor_inertia > 0) or np.any(self.viscous > 0) or np.any(self.coulomb > 0)
@@ -296,25 +255,6 @@ class PyBulletArm(Plant):
         # A = M + diag(Ja + dt cv): armature plus the implicit part of viscous friction.
         self._diag = np.diag(self.rotor_inertia + dt * self.viscous)
         self._zeros = [0.0] * n
-        counts = np.where(self.counts_per_rev > 0, self.counts_per_rev.astype(np.float64), _IDEAL_COUNTS)
-        self._q_scale = counts / (2.0 * math.pi)
-        self._q_step = (2.0 * math.pi) / counts
-        self._quantise = bool(np.any(self.counts_per_rev > 0))
-        self._inv_h = 1.0 / self.h
-        d = self.delay_samples
-        self._L = int(d.max()) + 1
-        self._uniform_delay = bool(np.all(d == d[0]))
-        self._ee_delay = int(d.max())
-        # Ring buffers of the encoder reading, its velocity and the true end effector.
-        self._Q = np.zeros((self._L, n))
-        self._V = np.zeros((self._L, n))
-        self._E = np.zeros((self._L, 3))
-        self._cols = np.arange(n)
-        # rows[w] = the buffer row each joint reads when the newest row is w.
-        self._rows = (np.arange(self._L)[:, None] - d[None, :]) % self._L
-        self._qq = np.empty(n)
-        # z = [b | tau_c | qd]: one matrix product of it gives the plant torque.
-        self._z = np.zeros(3 * n)
         self._eye = np.eye(n)
         self._W = np.zeros((2 * n if self._has_coulomb else n, 3 * n))
 
@@ -327,13 +267,8 @@ class PyBulletArm(Plant):
         qd0 = np.zeros(self.n_joints) if qd0 is None else qd0
         for j, qj, vj in zip(self._idx, q0, qd0, strict=True):
             p.resetJointState(body, j, float(qj), float(vj), physicsClientId=c)
-        self._k = 0
         self._read_true()
-        self._quantised_position(self._qq)
-        self._Q[:] = self._qq
-        self._V[:] = 0.0
-        self._E[:] = self._true_ee()
-        self._w = 0
+        self._reset_sensors(self._q_list, self._true_ee())
         self._factor_age = self._refresh_every  # refresh on the first step
         self._wall0 = time.perf_counter()
 
@@ -341,14 +276,6 @@ class PyBulletArm(Plant):
         st = p.getJointStates(self._body, self._idx, physicsClientId=self._c)
         self._q_list = [s[0] for s in st]
         self._v_list = [s[1] for s in st]
-
-    def _quantised_position(self, out: NDArray[np.float64]) -> NDArray[np.float64]:
-        out[:] = self._q_list
-        if self._quantise:
-            out *= self._q_scale
-            np.rint(out, out=out)
-            out *= self._q_step
-        return out
 
     def _true_ee(self) -> tuple[float, float, float]:
         st = p.getLinkState(self._body, self._ee, computeForwardKinematics=1, physicsClientId=self._c)
@@ -360,27 +287,11 @@ class PyBulletArm(Plant):
     def from_config(cls, cfg: Any, h: float) -> PyBulletArm:
         return from_config(cfg, h)
 
-    # --- Plant interface -----------------------------------------------------------
+    # --- the engine's period -------------------------------------------------------
 
-    def measure(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Encoder positions and velocities, delayed (arrays valid until ``apply``)."""
-        w = self._w
-        if self._uniform_delay:
-            r = self._rows[w, 0]
-            return self._Q[r], self._V[r]
-        rows = self._rows[w]
-        return self._Q[rows, self._cols], self._V[rows, self._cols]
-
-    def end_effector(self) -> NDArray[np.float64]:
-        """True end-effector position (m) at the instant of the measurement."""
-        return self._E[(self._w - self._ee_delay) % self._L]
-
-    def apply(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
-        c, body, idx, z = self._c, self._body, self._idx, self._z
-        n = self.n_joints
-        tc = z[n : 2 * n]
-        np.minimum(tau, self._hi, out=tc)
-        np.maximum(tc, self._lo, out=tc)  # actuator torque limit
+    def _advance(self, tc: NDArray[np.float64]) -> tuple[list[float], tuple[float, float, float]]:
+        """Hold the limited torque ``tc`` (a view into z) over the period's sub-steps."""
+        c, body, idx = self._c, self._body, self._idx
         step, set_torque, states, TORQUE = (
             p.stepSimulation,
             p.setJointMotorControlArray,
@@ -394,20 +305,12 @@ class PyBulletArm(Plant):
             st = states(body, idx, physicsClientId=c)
             self._q_list = [s[0] for s in st]
             self._v_list = [s[1] for s in st]
-        self._k += 1
-        # New encoder sample into the ring buffer.
-        w = self._w = (self._w + 1) % self._L
-        Q, V = self._Q, self._V
-        self._quantised_position(Q[w])
-        np.subtract(Q[w], Q[w - 1], out=V[w])  # w - 1 = -1 wraps to the last row
-        V[w] *= self._inv_h
-        self._E[w] = self._true_ee()
         if self.gui:
             # Lock-step at wall-clock pace so a person can watch.
-            lag = self._k * self.h - (time.perf_counter() - self._wall0)
+            lag = (self._k + 1) * self.h - (time.perf_counter() - self._wall0)
             if lag > 0:
                 time.sleep(lag)
-        return tc
+        return self._q_list, self._true_ee()
 
     def _refresh(self) -> None:
         """Rebuild the matrices of the actuator model from M(q) (module docstring).
@@ -495,10 +398,6 @@ class PyBulletArm(Plant):
         """The simulator's exact joint positions and velocities now (for tests)."""
         return np.array(self._q_list), np.array(self._v_list)
 
-    def joint_limits(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """URDF position limits (rad), each length n (inf where the URDF has none)."""
-        return self.position_min.copy(), self.position_max.copy()
-
     def mass_matrix(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
         """M(q) of the rigid links plus diag(rotor_inertia): the arm's true inertia."""
         c = self._fk_client
@@ -508,62 +407,23 @@ class PyBulletArm(Plant):
         M = np.array(p.calculateMassMatrix(self._fk_body, [float(v) for v in q], physicsClientId=c))
         return M + np.diag(self.rotor_inertia)
 
-    def log_metadata(self) -> dict[str, str]:
-        """What a replay tool needs to draw the robot, plus the actuator model."""
-        return {
-            "urdf": self.urdf,
-            "urdf_joint_names": json.dumps(self.joint_names),
-            "end_effector_link": self.end_effector_link,
-            "end_effector_offset_m": json.dumps(list(self.ee_offset)),
-            "physics": json.dumps(
-                {"engine": "pybullet", "time_step_s": self.h / self.substeps, "substeps": self.substeps}
-            ),
-            "actuator": json.dumps(
-                {
-                    "rotor_inertia": self.rotor_inertia.tolist(),
-                    "viscous": self.viscous.tolist(),
-                    "coulomb": self.coulomb.tolist(),
-                    "torque_limit": self.torque_limit.tolist(),
-                    "encoder_counts_per_rev": self.counts_per_rev.tolist(),
-                    "delay_samples": self.delay_samples.tolist(),
-                    "mass_matrix_period": self.mass_matrix_period,
-                }
-            ),
-        }
+    def _physics_metadata(self) -> dict[str, Any]:
+        return {"engine": "pybullet", **super()._physics_metadata()}
+
+    def _actuator_metadata(self) -> dict[str, Any]:
+        return {**super()._actuator_metadata(), "mass_matrix_period": self.mass_matrix_period}
 
 
 def from_config(plant_cfg: Any, h: float) -> PyBulletArm:
     """The plant of a validated ``[plant] type = "pybullet"`` section."""
-    from ffotsmc_cli.config import per_joint
-    from ffotsmc_cli.config.pybullet import IIWA_EE_LINK, IIWA_JOINTS
-
     cfg = plant_cfg
-    n = cfg.n_joints
-    names = cfg.joint_names
-    ee = cfg.end_effector_link
-    if cfg.is_default_robot:
-        names = names or IIWA_JOINTS
-        ee = ee or IIWA_EE_LINK
-    a = cfg.actuator
     try:
         return PyBulletArm(
             cfg.urdf,
             h,
-            joint_names=names,
-            end_effector_link=ee,
-            end_effector_offset_m=tuple(cfg.end_effector_offset_m),
-            initial_position=per_joint(cfg.initial_position, n),
-            gravity_m_s2=cfg.gravity_m_s2,
-            substeps=cfg.substeps,
             gui=cfg.gui,
-            rotor_inertia=per_joint(a.rotor_inertia, n),
-            viscous=per_joint(a.viscous, n),
-            coulomb=per_joint(a.coulomb, n),
-            torque_limit=per_joint(a.torque_limit, n),
-            counts_per_rev=per_joint(a.encoder_counts_per_rev, n),
-            delay_samples=per_joint(a.delay_samples, n),
             mass_matrix_period=cfg.mass_matrix_period,
-            expected_joints=n,
+            **arm_kwargs(cfg),
         )
     except ValueError as exc:
         if isinstance(exc, ConfigError):

@@ -1,0 +1,289 @@
+"""The actuator and sensor model every simulated arm shares, written once.
+
+A simulated URDF arm (``plants/pybullet.py``, ``plants/mujoco.py``) is a physics
+engine between two engine-independent halves, both here in :class:`SimulatedArm`:
+
+    apply(tau):  tau_applied = actuate(tau)         # the drive: torque limit
+                 q, ee = engine.advance(tau_joint)  # the engine: one period, tau held
+                 sample(q, ee)                      # the sensors: encoder, delay
+    measure():   the delayed encoder reading        # what the controller sees
+
+* Drive (:meth:`SimulatedArm._actuate`): the commanded torque is clipped to
+  +-torque_limit_j. ``tau_applied`` is what the drive produced (returned by
+  ``apply``, logged, fed to the SPO); ``tau_joint`` is the torque acting on the
+  joint that the engine integrates. Today they are the same array.
+* Sensors (:meth:`SimulatedArm._sample`): positions quantised to counts_per_rev
+  per joint revolution (0 = ideal), velocity the backward difference of the
+  quantised positions (a drive without a tachometer), and a per-joint
+  measurement delay: ``measure()`` at tick k returns the reading of tick
+  k - delay_j. ``end_effector()`` is the true (unquantised) end-effector
+  position of the same instant (the largest delay, if they differ), so the
+  Cartesian rows of a table describe the same samples as the joint rows.
+* Rotor inertia, viscous and Coulomb friction are validated here but belong to
+  the physics: each engine maps them onto its own model (PyBullet through the
+  mass matrix, MuJoCo natively), and ``tests/test_mujoco.py`` checks that the
+  two give the same motion.
+
+Where perturbations of the arm go (one place each, for both engines): sensor
+noise and extra measurement delay in :meth:`_sample` / the ring buffers of
+:meth:`_init_model`; an external torque disturbance in :meth:`_actuate`, added
+to ``tau_joint`` only (a disturbance is not something the drive applied, so
+``tau_applied`` stays the drive's); a payload at the end effector changes the
+link's inertia, which only the engine can do -- a parameter here and one
+``_set_payload`` hook per engine. The engines stay bit-identical to their own
+behaviour as long as a perturbation is off.
+
+Each engine implements :meth:`_advance` (hold ``tau_joint`` over one period and
+return the true joint positions and end effector of the new state), its own
+``reset``, ``forward_kinematics``, ``mass_matrix``, ``true_state``, ``close``
+and ``_physics_metadata``.
+"""
+
+from __future__ import annotations
+
+import abc
+import json
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ffotsmc_cli.config.types import ConfigError
+from ffotsmc_cli.plants.base import KINEMATICS, Plant
+
+#: Stand-in resolution for "no quantisation" (counts_per_rev = 0): 2^50 counts per
+#: revolution, 5.6e-15 rad, below what a float64 angle of order 1 resolves anyway.
+IDEAL_COUNTS = float(2**50)
+
+
+def per_joint_array(value: ArrayLike, n: int, name: str, dtype: Any = np.float64) -> NDArray:
+    """A per-joint parameter as an array of length n; a single value broadcasts."""
+    a = np.asarray(value, dtype=dtype)
+    a = np.broadcast_to(a, (n,)).copy() if a.ndim == 0 or a.size == 1 else a.copy()
+    if a.shape != (n,):
+        raise ValueError(f"{name}: expected {n} values, got {a.size}")
+    return a
+
+
+def arm_kwargs(cfg: Any) -> dict[str, Any]:
+    """Constructor keywords of a simulated arm from a validated ``UrdfArmConfig``
+    table (the keys both engines share, defaults of the default robot filled in)."""
+    from ffotsmc_cli.config import per_joint
+    from ffotsmc_cli.config.pybullet import IIWA_EE_LINK, IIWA_JOINTS
+
+    n = cfg.n_joints
+    names = cfg.joint_names
+    ee = cfg.end_effector_link
+    if cfg.is_default_robot:
+        names = names or IIWA_JOINTS
+        ee = ee or IIWA_EE_LINK
+    a = cfg.actuator
+    return {
+        "joint_names": names,
+        "end_effector_link": ee,
+        "end_effector_offset_m": tuple(cfg.end_effector_offset_m),
+        "initial_position": per_joint(cfg.initial_position, n),
+        "gravity_m_s2": cfg.gravity_m_s2,
+        "substeps": cfg.substeps,
+        "rotor_inertia": per_joint(a.rotor_inertia, n),
+        "viscous": per_joint(a.viscous, n),
+        "coulomb": per_joint(a.coulomb, n),
+        "torque_limit": per_joint(a.torque_limit, n),
+        "counts_per_rev": per_joint(a.encoder_counts_per_rev, n),
+        "delay_samples": per_joint(a.delay_samples, n),
+        "expected_joints": n,
+    }
+
+
+class SimulatedArm(Plant):
+    """A lock-step URDF arm: the shared drive and sensor model around an engine.
+
+    Subclasses set ``n_joints``, ``joint_names``, ``revolute``, ``h``,
+    ``position_min``/``position_max``, ``urdf``, ``end_effector_link``,
+    ``ee_offset``, ``substeps``, call :meth:`_init_model` once, and implement
+    :meth:`_advance` (module docstring).
+    """
+
+    capabilities = frozenset({KINEMATICS})
+
+    urdf: str
+    end_effector_link: str
+    ee_offset: tuple[float, float, float]
+    substeps: int
+    position_min: NDArray[np.float64]
+    position_max: NDArray[np.float64]
+
+    # --- construction -------------------------------------------------------------
+
+    def _init_model(
+        self,
+        rotor_inertia: ArrayLike,
+        viscous: ArrayLike,
+        coulomb: ArrayLike,
+        torque_limit: ArrayLike,
+        counts_per_rev: ArrayLike,
+        delay_samples: ArrayLike,
+        tau_joint: NDArray[np.float64] | None = None,
+    ) -> None:
+        """Validate the per-joint parameters and build the drive's and sensors' buffers.
+
+        ``tau_joint``: the engine's own array for the torque on the joints (a view
+        into its buffers), if it wants the drive to write there; else one is made.
+        """
+        n = self.n_joints
+        self.rotor_inertia = per_joint_array(rotor_inertia, n, "rotor_inertia")
+        self.viscous = per_joint_array(viscous, n, "viscous")
+        self.coulomb = per_joint_array(coulomb, n, "coulomb")
+        self.torque_limit = per_joint_array(torque_limit, n, "torque_limit")
+        self.counts_per_rev = per_joint_array(counts_per_rev, n, "counts_per_rev", np.int64)
+        self.delay_samples = per_joint_array(delay_samples, n, "delay_samples", np.int64)
+        if np.any(self.rotor_inertia < 0) or np.any(self.viscous < 0) or np.any(self.coulomb < 0):
+            raise ValueError("rotor_inertia, viscous and coulomb must be >= 0")
+        if (
+            np.any(self.torque_limit <= 0)
+            or np.any(self.counts_per_rev < 0)
+            or np.any(self.delay_samples < 0)
+        ):
+            raise ValueError("torque_limit must be > 0, counts_per_rev and delay_samples >= 0")
+        # Drive.
+        self._hi = self.torque_limit.copy()
+        self._lo = -self.torque_limit
+        self._tau_joint = np.zeros(n) if tau_joint is None else tau_joint
+        # Encoder.
+        counts = np.where(self.counts_per_rev > 0, self.counts_per_rev.astype(np.float64), IDEAL_COUNTS)
+        self._q_scale = counts / (2.0 * math.pi)
+        self._q_step = (2.0 * math.pi) / counts
+        self._quantise = bool(np.any(self.counts_per_rev > 0))
+        self._inv_h = 1.0 / self.h
+        # Delay: ring buffers of the encoder reading, its velocity and the true end effector.
+        d = self.delay_samples
+        self._L = int(d.max()) + 1
+        self._uniform_delay = bool(np.all(d == d[0]))
+        self._ee_delay = int(d.max())
+        self._Q = np.zeros((self._L, n))
+        self._V = np.zeros((self._L, n))
+        self._E = np.zeros((self._L, 3))
+        # Row views, made once (indexing a 2-D array builds a new view every time).
+        self._Q_rows, self._V_rows, self._E_rows = list(self._Q), list(self._V), list(self._E)
+        self._cols = np.arange(n)
+        # rows[w] = the buffer row each joint reads when the newest row is w.
+        self._rows = (np.arange(self._L)[:, None] - d[None, :]) % self._L
+        self._read_row = [int(r) for r in self._rows[:, 0]]
+        self._ee_row = [(w - self._ee_delay) % self._L for w in range(self._L)]
+        self._w = 0
+        self._k = 0
+
+    def _initial_position(self, initial_position: ArrayLike | None) -> NDArray[np.float64]:
+        """q0 (rad, length n), refused with one line when outside the URDF limits."""
+        n = self.n_joints
+        q0 = (
+            np.zeros(n)
+            if initial_position is None
+            else np.broadcast_to(np.asarray(initial_position, dtype=np.float64), (n,)).copy()
+        )
+        out = (q0 < self.position_min) | (q0 > self.position_max)
+        if out.any():
+            j = int(np.argmax(out))
+            raise ConfigError(
+                f"plant.initial_position: joint {j + 1} ({self.joint_names[j]}) at {q0[j]:.6g} rad is "
+                f"outside the URDF limits [{self.position_min[j]:.6g}, {self.position_max[j]:.6g}]"
+            )
+        return q0
+
+    # --- the shared model -----------------------------------------------------------
+
+    def _actuate(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The drive: clip ``tau`` to the torque limit into ``_tau_joint``; return the
+        torque applied (NaN passes, so a diverging controller is seen as diverged)."""
+        tc = self._tau_joint
+        np.minimum(tau, self._hi, out=tc)
+        np.maximum(tc, self._lo, out=tc)
+        return tc
+
+    def _reset_sensors(self, q: Sequence[float] | NDArray[np.float64], ee: ArrayLike) -> None:
+        """Fill the sensor history with the reading of the state (q, ee), at rest."""
+        self._k = 0
+        self._w = 0
+        self._quantised(q, self._Q_rows[0])
+        self._Q[:] = self._Q_rows[0]
+        self._V[:] = 0.0
+        self._E[:] = ee
+
+    def _quantised(self, q: Sequence[float] | NDArray[np.float64], out: NDArray[np.float64]) -> None:
+        if self._quantise:
+            np.multiply(q, self._q_scale, out=out)
+            np.rint(out, out=out)
+            out *= self._q_step
+        else:
+            out[:] = q
+
+    def _sample(self, q: Sequence[float] | NDArray[np.float64], ee: ArrayLike) -> None:
+        """The sensors at the end of a period: encoder sample and end effector into the ring."""
+        self._k += 1
+        w = self._w = (self._w + 1) % self._L
+        qw, vw = self._Q_rows[w], self._V_rows[w]
+        self._quantised(q, qw)
+        np.subtract(qw, self._Q_rows[w - 1], out=vw)  # w - 1 = -1 wraps to the last row
+        vw *= self._inv_h
+        self._E_rows[w][:] = ee
+
+    @abc.abstractmethod
+    def _advance(self, tau_joint: NDArray[np.float64]) -> tuple[Any, Any]:
+        """Hold ``tau_joint`` over one period; the true joint positions and end
+        effector (m) of the new state."""
+
+    # --- Plant interface -----------------------------------------------------------
+
+    def measure(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Encoder positions and velocities, delayed (arrays valid until ``apply``)."""
+        w = self._w
+        if self._uniform_delay:
+            r = self._read_row[w]
+            return self._Q_rows[r], self._V_rows[r]
+        rows = self._rows[w]
+        return self._Q[rows, self._cols], self._V[rows, self._cols]
+
+    def end_effector(self) -> NDArray[np.float64]:
+        """True end-effector position (m) at the instant of the measurement."""
+        return self._E_rows[self._ee_row[self._w]]
+
+    def apply(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Limit ``tau``, advance one period with it held, sample the sensors; return
+        the torque applied (valid until the next call)."""
+        applied = self._actuate(tau)
+        q, ee = self._advance(self._tau_joint)
+        self._sample(q, ee)
+        return applied
+
+    def joint_limits(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """URDF position limits (rad), each length n (inf where the URDF has none)."""
+        return self.position_min.copy(), self.position_max.copy()
+
+    # --- metadata -----------------------------------------------------------------
+
+    def _physics_metadata(self) -> dict[str, Any]:
+        """The engine's part of the ``physics`` metadata (engine name, time step, ...)."""
+        return {"time_step_s": self.h / self.substeps, "substeps": self.substeps}
+
+    def _actuator_metadata(self) -> dict[str, Any]:
+        return {
+            "rotor_inertia": self.rotor_inertia.tolist(),
+            "viscous": self.viscous.tolist(),
+            "coulomb": self.coulomb.tolist(),
+            "torque_limit": self.torque_limit.tolist(),
+            "encoder_counts_per_rev": self.counts_per_rev.tolist(),
+            "delay_samples": self.delay_samples.tolist(),
+        }
+
+    def log_metadata(self) -> dict[str, str]:
+        """What a replay tool needs to draw the robot, plus the physics and actuator model."""
+        return {
+            "urdf": self.urdf,
+            "urdf_joint_names": json.dumps(self.joint_names),
+            "end_effector_link": self.end_effector_link,
+            "end_effector_offset_m": json.dumps(list(self.ee_offset)),
+            "physics": json.dumps(self._physics_metadata()),
+            "actuator": json.dumps(self._actuator_metadata()),
+        }
