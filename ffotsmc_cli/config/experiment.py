@@ -92,6 +92,7 @@ class SisoPlantConfig(_Model):
 
 
 from ffotsmc_cli.config.can import CanPlantConfig  # noqa: E402
+from ffotsmc_cli.config.mujoco import MuJoCoPlantConfig  # noqa: E402
 from ffotsmc_cli.config.pybullet import PyBulletPlantConfig  # noqa: E402
 from ffotsmc_cli.config.trajectory import (  # noqa: E402, F401 - re-exported
     ConstantTrajectory,
@@ -102,7 +103,7 @@ from ffotsmc_cli.config.trajectory import (  # noqa: E402, F401 - re-exported
 )
 
 #: The plant types whose config models live here; any other type names a plug-in plant.
-BUILTIN_PLANTS = ("siso", "pybullet", "can")
+BUILTIN_PLANTS = ("siso", "pybullet", "mujoco", "can")
 
 
 def _plant_tag(v: Any) -> str | None:
@@ -139,6 +140,7 @@ def _plugin_plant(v: Any, info: ValidationInfo) -> Any:
 PlantConfig = Annotated[
     Annotated[SisoPlantConfig, Tag("siso")]
     | Annotated[PyBulletPlantConfig, Tag("pybullet")]
+    | Annotated[MuJoCoPlantConfig, Tag("mujoco")]
     | Annotated[CanPlantConfig, Tag("can")]
     | Annotated[Any, BeforeValidator(_plugin_plant), Tag("plugin")],
     Discriminator(

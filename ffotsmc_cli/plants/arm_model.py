@@ -156,7 +156,8 @@ class SimulatedArm(Plant):
         self._q_scale = counts / (2.0 * math.pi)
         self._q_step = (2.0 * math.pi) / counts
         self._quantise = bool(np.any(self.counts_per_rev > 0))
-        self._inv_h = 1.0 / self.h
+        # 1/h per joint: an array operand costs less per call than a Python float.
+        self._inv_h = np.full(n, 1.0 / self.h)
         # Delay: ring buffers of the encoder reading, its velocity and the true end effector.
         d = self.delay_samples
         self._L = int(d.max()) + 1
@@ -224,9 +225,14 @@ class SimulatedArm(Plant):
         self._k += 1
         w = self._w = (self._w + 1) % self._L
         qw, vw = self._Q_rows[w], self._V_rows[w]
-        self._quantised(q, qw)
+        if self._quantise:
+            np.multiply(q, self._q_scale, out=qw)
+            np.rint(qw, out=qw)
+            np.multiply(qw, self._q_step, out=qw)
+        else:
+            qw[:] = q
         np.subtract(qw, self._Q_rows[w - 1], out=vw)  # w - 1 = -1 wraps to the last row
-        vw *= self._inv_h
+        np.multiply(vw, self._inv_h, out=vw)
         self._E_rows[w][:] = ee
 
     @abc.abstractmethod

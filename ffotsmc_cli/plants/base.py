@@ -51,6 +51,7 @@ Clock = Literal["lockstep", "wall"]
 PLANTS: dict[str, str] = {
     "siso": "ffotsmc_cli.plants.siso:SisoPlant",
     "pybullet": "ffotsmc_cli.plants.pybullet:PyBulletArm",
+    "mujoco": "ffotsmc_cli.plants.mujoco:MuJoCoArm",
     "can": "ffotsmc_cli.plants.can.arm:CanArm",
 }
 
