@@ -1,36 +1,64 @@
-"""Benchmark: the full 7-DOF simulated experiment with complete logging.
+"""Benchmark: the full 7-DOF simulated experiment on both physics engines.
 
     python benchmarks/bench_sim7.py [--repeats 3] [--variant FFOTSMCSPO]
 
-Runs configs/sim-iiwa/assembly.toml (the paper's 37.5 s assembly task, 18,750
-samples at 2 ms, on the simulated iiwa with its actuator model) exactly as
-`ffotsmc run` does -- MCAP log of every tick, end effector included -- and
-prints the real-time factor (DESIGN.md target: >= 50x), best of --repeats on
-this shared machine; then the same run with one physics step per period and
-with the actuator model's matrices rebuilt every period, and a per-tick
-breakdown of where the time goes (backend, controller, log writer, each
-replayed alone from the run's log). Not a test: numbers depend on the machine.
+One run measures both engines on the same machine at the same time, so their
+ratio survives a machine that other work slows down:
+
+1. the paper's 37.5 s assembly task (18,750 samples at 2 ms, complete MCAP
+   logging, end effector included), exactly as ``ffotsmc run`` does it, on
+   MuJoCo (configs/sim-iiwa-mujoco/assembly.toml) and on PyBullet
+   (configs/sim-iiwa/assembly.toml): the real-time factor, best of --repeats
+   (DESIGN.md: >= 50x on MuJoCo, >= 24x on PyBullet), and their ratio; plus
+   each engine with one physics step per period, and PyBullet with its
+   actuator matrices rebuilt every period;
+2. per engine, the per-tick cost of each part replayed alone from the run's log
+   (plant, controller, log writer) and the loop around them;
+3. ``ffotsmc compare CONFIG --variants all`` on each config, process start to
+   exit (target <= 3 s on 2 cores);
+4. ``ffotsmc run`` of the MuJoCo config against the default run (PyBullet),
+   process start to exit (target: MuJoCo < 0.7x).
+
+Not a test: numbers depend on the machine and on what else runs on it.
 """
 
 from __future__ import annotations
 
 import argparse
 import gc
+import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from ffotsmc_cli.run.setup import make_controller, make_lockstep_plant as make_backend  # noqa: E402
 from ffotsmc_cli.config import Experiment, load_experiment  # noqa: E402
 from ffotsmc_cli.logs import LogWriter, read_log  # noqa: E402
 from ffotsmc_cli.run import run_experiment  # noqa: E402
+from ffotsmc_cli.run.setup import make_controller, make_lockstep_plant  # noqa: E402
 
-CONFIG = ROOT / "configs" / "sim-iiwa" / "assembly.toml"
+CONFIGS = {
+    "mujoco": ROOT / "configs" / "sim-iiwa-mujoco" / "assembly.toml",
+    "pybullet": ROOT / "configs" / "sim-iiwa" / "assembly.toml",
+}
+LOGGED = (
+    "x",
+    "xdot",
+    "x_d",
+    "xdot_d",
+    "xddot_d",
+    "e",
+    "s",
+    "u",
+    "tau",
+    "x1_hat",
+    "x2_hat",
+    "x3_hat",
+    "psi_hat",
+)
 
 
 def with_plant(exp: Experiment, **plant) -> Experiment:
@@ -38,14 +66,11 @@ def with_plant(exp: Experiment, **plant) -> Experiment:
     return exp.model_copy(update={"plant": p})
 
 
-def best_rtf(exp: Experiment, text: str, variant: str, repeats: int, tmp: Path) -> tuple[float, float, str]:
-    best, status = 0.0, ""
-    wall = 0.0
-    for i in range(repeats):
+def best_rtf(exp: Experiment, text: str, variant: str, repeats: int, log: Path) -> tuple[float, float, str]:
+    best, wall, status = 0.0, 0.0, ""
+    for _ in range(repeats):
         gc.collect()
-        res = run_experiment(
-            exp, text, variant=variant, log_path=tmp / f"run{i}.mcap", progress=False, overwrite=True
-        )
+        res = run_experiment(exp, text, variant=variant, log_path=log, progress=False, overwrite=True)
         status = f"{res.status}, {res.samples} samples"
         if res.real_time_factor > best:
             best, wall = res.real_time_factor, res.wall_s
@@ -55,53 +80,36 @@ def best_rtf(exp: Experiment, text: str, variant: str, repeats: int, tmp: Path) 
 def breakdown(exp: Experiment, variant: str, log_path: Path, tmp: Path) -> dict[str, float]:
     """Mean per-tick cost (us) of each part, each timed alone over the whole run.
 
-    The parts are replayed from a finished run's log: the backend gets the
-    logged torques (the simulation is deterministic, so it retraces the same
-    motion), the controller the logged measurements and references, the log
-    writer the logged ticks. Means, not medians: the mass-matrix refresh and the
-    log's chunk compression happen every few ticks and belong to the cost.
+    The parts are replayed from a finished run's log: the plant gets the logged
+    torques (the simulation is deterministic, so it retraces the same motion),
+    the controller the logged measurements and references, the log writer the
+    logged ticks. Means, not medians: PyBullet's matrix refresh and the log's
+    chunk compression happen every few ticks and belong to the cost.
     """
     log = read_log(log_path)
-    d = log.data
-    N = log.samples
-    h = exp.run.sample_time_s
+    d, N, h = log.data, log.samples, exp.run.sample_time_s
     pc = time.perf_counter
     out = {}
     gc.disable()
     try:
-        backend = make_backend(exp)
+        plant = make_lockstep_plant(exp)
         try:
             tau = d["tau"]
             t0 = pc()
             for k in range(N):
-                backend.measure()
-                backend.end_effector()
-                backend.apply(tau[k])
-            out["backend (measure + end_effector + apply)"] = (pc() - t0) / N
+                plant.measure()
+                plant.end_effector()
+                plant.apply(tau[k])
+            out["plant (measure + end_effector + apply)"] = (pc() - t0) / N
         finally:
-            backend.close()
+            plant.close()
         ctrl = make_controller(exp, variant)
         x, xd, xr, xddr = d["x"], d["xdot"], d["x_d"], d["xddot_d"]
         t0 = pc()
         for k in range(N):
             ctrl.step(x[k], xd[k], xr[k], xddr[k])
         out["controller step"] = (pc() - t0) / N
-        names = (
-            "x",
-            "xdot",
-            "x_d",
-            "xdot_d",
-            "xddot_d",
-            "e",
-            "s",
-            "u",
-            "tau",
-            "x1_hat",
-            "x2_hat",
-            "x3_hat",
-            "psi_hat",
-        )
-        cols = [d[nm] for nm in names]
+        cols = [d[nm] for nm in LOGGED]
         ee, ee_d = d["ee"], d["ee_d"]
         writer = LogWriter(
             tmp / "replay.mcap",
@@ -123,34 +131,70 @@ def breakdown(exp: Experiment, variant: str, log_path: Path, tmp: Path) -> dict[
     return out
 
 
+def process_wall(args: list[str], repeats: int) -> tuple[float, int]:
+    """Best start-to-exit wall time (s) of ``python -m ffotsmc_cli.cli ARGS``, and its exit code."""
+    best, rc = float("inf"), 0
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        proc = subprocess.run(
+            [sys.executable, "-m", "ffotsmc_cli.cli", *args], cwd=ROOT, capture_output=True, text=True
+        )
+        best, rc = min(best, time.perf_counter() - t0), proc.returncode
+        if rc != 0:
+            print(f"  (exit {rc}: {proc.stderr.strip()[-200:]})")
+    return best, rc
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--variant", default="FFOTSMCSPO")
     args = ap.parse_args()
-    exp, text = load_experiment(CONFIG)
-    print(f"config {CONFIG.relative_to(ROOT)}, variant {args.variant}, best of {args.repeats}")
+    loaded = {engine: load_experiment(path) for engine, path in CONFIGS.items()}
+    h = loaded["mujoco"][0].run.sample_time_s
+    print(f"variant {args.variant}, best of {args.repeats}; 18,750 samples at 2 ms, complete logging")
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
+        mj, mj_text = loaded["mujoco"]
+        pb, pb_text = loaded["pybullet"]
         cases = [
-            (f"shipped (substeps {exp.plant.substeps}, actuator model)", exp),
-            ("the same with substeps 1", with_plant(exp, substeps=1)),
-            ("the same with the model matrices every period", with_plant(exp, mass_matrix_period=1)),
+            ("mujoco", f"MuJoCo, shipped (substeps {mj.plant.substeps})", mj, mj_text),
+            ("mujoco-1", "MuJoCo, substeps 1", with_plant(mj, substeps=1), mj_text),
+            ("pybullet", f"PyBullet, shipped (substeps {pb.plant.substeps})", pb, pb_text),
+            ("pybullet-1", "PyBullet, substeps 1", with_plant(pb, substeps=1), pb_text),
+            ("pybullet-m1", "PyBullet, matrices every period", with_plant(pb, mass_matrix_period=1), pb_text),
         ]
-        print(f"{'case':48s} {'RTF':>7s} {'wall s':>7s} {'us/tick':>8s}  status")
-        shipped_us = 0.0
-        for label, e in cases:
-            rtf, wall, status = best_rtf(e, text, args.variant, args.repeats, tmp)
-            shipped_us = shipped_us or 1e6 * exp.run.sample_time_s / rtf
-            print(f"{label:48s} {rtf:6.1f}x {wall:7.2f} {1e6 * exp.run.sample_time_s / rtf:8.1f}  {status}")
-        print("\nper-tick mean cost of the shipped case, each part replayed alone (us):")
-        parts = breakdown(exp, args.variant, tmp / "run0.mcap", tmp)
-        for part, us in parts.items():
-            print(f"  {part:44s} {us:6.1f}")
+        print(f"\n{'case':40s} {'RTF':>7s} {'wall s':>7s} {'us/tick':>8s}  status")
+        rtf: dict[str, float] = {}
+        for key, label, e, text in cases:
+            rtf[key], wall, status = best_rtf(e, text, args.variant, args.repeats, tmp / f"{key}.mcap")
+            print(f"{label:40s} {rtf[key]:6.1f}x {wall:7.2f} {1e6 * h / rtf[key]:8.1f}  {status}")
         print(
-            f"  {'the loop around them (best run - sum)':44s} {shipped_us - parts['sum of the parts']:6.1f}"
+            f"MuJoCo / PyBullet real-time factor: {rtf['mujoco'] / rtf['pybullet']:.2f}x "
+            f"(targets: MuJoCo >= 50x, PyBullet >= 24x)"
         )
-        print("  target for >= 50x: 40 us per tick for everything")
+        for engine, (e, _) in loaded.items():
+            print(f"\nper-tick mean cost on {engine}, each part replayed alone (us):")
+            parts = breakdown(e, args.variant, tmp / f"{engine}.mcap", tmp)
+            for part, us in parts.items():
+                print(f"  {part:44s} {us:6.1f}")
+            loop = 1e6 * h / rtf[engine] - parts["sum of the parts"]
+            print(f"  {'the loop around them (best run - sum)':44s} {loop:6.1f}")
+        print("  budget for 50x: 40 us per tick for everything")
+
+        print("\nprocess start to exit, best of", args.repeats)
+        compare_s = {}
+        for engine, path in CONFIGS.items():
+            cmd = ["compare", str(path), "--variants", "all", "--format", "json", "--log-dir", str(tmp)]
+            compare_s[engine], _ = process_wall(cmd, args.repeats)
+            print(f"  compare --variants all, {engine:8s} {compare_s[engine]:6.2f} s   (target <= 3 s)")
+        run_s = {}
+        for engine, cfg in (("mujoco", str(CONFIGS["mujoco"])), ("pybullet", None)):
+            cmd = ["run", *([cfg] if cfg else []), "-q", "--force", "--log", str(tmp / "run.mcap")]
+            run_s[engine], _ = process_wall(cmd, args.repeats)
+            label = "run sim-iiwa-mujoco/assembly" if cfg else "run (default: sim-iiwa/assembly)"
+            print(f"  {label:35s} {run_s[engine]:6.2f} s")
+        print(f"  MuJoCo / default run: {run_s['mujoco'] / run_s['pybullet']:.2f}x   (target < 0.7x)")
 
 
 if __name__ == "__main__":

@@ -286,3 +286,20 @@ def test_bad_mujoco_config_is_one_line_and_exit_2(tmp_path, line, words):
     assert err.startswith("error: ") and "\n" not in err and "Traceback" not in err, err
     for w in words:
         assert w in err, (w, err)
+
+
+def test_a_diverging_arm_stays_diverged_and_mujoco_writes_no_file(tmp_path, monkeypatch, capfd):
+    from ffotsmc_cli.plants import mujoco as engine
+
+    monkeypatch.chdir(tmp_path)
+    a = MuJoCoArm(URDF, 0.002, initial_position=Q0)
+    try:
+        a.apply(np.full(7, np.nan))
+        a.apply(np.zeros(7))
+        # No automatic reset to q = 0: the loop sees the non-finite state and stops.
+        assert np.all(np.isnan(a.measure()[0])) and np.all(np.isnan(a.true_state()[0]))
+    finally:
+        a.close()
+    assert any("Nan, Inf or huge value" in w for w in engine.WARNINGS)
+    assert list(tmp_path.iterdir()) == []  # no MUJOCO_LOG.TXT
+    assert "WARNING" not in capfd.readouterr().err

@@ -35,7 +35,8 @@ saves most of the load time). The root link has no joint, so the base is fixed.
   PyBullet plant sets its joint damping to zero likewise); contacts are
   disabled (the PyBullet plant loads no self-collision and has no other body);
   MuJoCo's automatic reset of an unstable simulation is disabled, so a
-  diverging arm stays diverged and the loop reports it.
+  diverging arm stays diverged and the loop reports it (MuJoCo's own warnings
+  are kept in :data:`WARNINGS`, not printed).
 
 Physics step dt = h / substeps. The drive writes the limited torque straight into
 ``qfrc_applied``, which MuJoCo holds over the sub-steps of the period. Each period
@@ -52,6 +53,7 @@ Forward kinematics of a trajectory, M(q) and the bias forces run on a second
 from __future__ import annotations
 
 import math
+from collections import deque
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
@@ -71,6 +73,15 @@ _INTEGRATORS = {
 }
 #: solimp of the "hard" friction rows: impedance 0.9999 at every violation.
 _HARD_SOLIMP = (0.9999, 0.9999, 0.001, 0.5, 2.0)
+
+#: MuJoCo's latest warnings (e.g. "Nan, Inf or huge value in QACC"), kept here
+#: instead of being printed and appended to MUJOCO_LOG.TXT in the working
+#: directory: a diverging arm is reported by the loop, in one line.
+WARNINGS: deque[str] = deque(maxlen=20)
+
+
+def _keep_warning(message: str) -> None:
+    WARNINGS.append(message)
 
 
 def mjcf_text(urdf: str | Path) -> str:
@@ -174,6 +185,8 @@ class MuJoCoArm(SimulatedArm):
         self.torque_weight = 0.5 if integrator == "rk4" else (self.substeps + 1) / (2.0 * self.substeps)
         self._closed = False
         self._fk: mujoco.MjData | None = None
+        if mujoco.get_mju_user_warning() is None:  # keep a handler someone else installed
+            mujoco.set_mju_user_warning(_keep_warning)
         m = self.model = load_model(self.urdf)
         self._setup(joint_names, end_effector_link, expected_joints)
         self.ee_offset = tuple(float(v) for v in end_effector_offset_m)  # type: ignore[assignment]
