@@ -53,12 +53,21 @@ Forward kinematics of a trajectory, M(q) and the bias forces run on a second
 from __future__ import annotations
 
 import math
-from collections import deque
+import os
+import sys
 import xml.etree.ElementTree as ET
+from collections import deque
 from pathlib import Path
 from typing import Any
 
-import mujoco
+if "mujoco" not in sys.modules:
+    # On import MuJoCo sets up an OpenGL context (glfw) for its renderer, which a
+    # plant never uses: a third of the import time, and the import is a large
+    # part of a MuJoCo run's start-up (bench_sim7.py times `ffotsmc run` start
+    # to exit). A GL backend the user chose (MUJOCO_GL) is kept.
+    os.environ.setdefault("MUJOCO_GL", "disable")
+
+import mujoco  # noqa: E402
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
