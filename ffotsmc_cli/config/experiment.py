@@ -92,8 +92,8 @@ class SisoPlantConfig(_Model):
 
 
 from ffotsmc_cli.config.can import CanPlantConfig  # noqa: E402
-from ffotsmc_cli.config.mujoco import MuJoCoPlantConfig  # noqa: E402
 from ffotsmc_cli.config.pybullet import PyBulletPlantConfig  # noqa: E402
+from ffotsmc_cli.config.mujoco import MuJoCoPlantConfig  # noqa: E402
 from ffotsmc_cli.config.trajectory import (  # noqa: E402, F401 - re-exported
     ConstantTrajectory,
     CsvTrajectoryConfig,
