@@ -108,13 +108,15 @@ def breakdown(exp: Experiment, variant: str, log_path: Path, tmp: Path) -> dict[
         t0 = pc()
         for k in range(N):
             ctrl.step(x[k], xd[k], xr[k], xddr[k])
-        out["controller step"] = step_s = (pc() - t0) / N
+        out["controller step"] = (pc() - t0) / N
         ctrl = make_controller(exp, variant)
-        t0 = pc()
+        spent = 0.0
         for k in range(N):
             ctrl.step(x[k], xd[k], xr[k], xddr[k])
+            t0 = pc()
             ctrl.applied(tau[k])
-        out["controller applied (the SPO's update)"] = (pc() - t0) / N - step_s
+            spent += pc() - t0
+        out["controller applied (the SPO's update)"] = spent / N
         cols = [d[nm] for nm in LOGGED]
         ee, ee_d = d["ee"], d["ee_d"]
         writer = LogWriter(

@@ -45,7 +45,7 @@ import abc
 import json
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -56,6 +56,8 @@ from ffotsmc_cli.plants.base import KINEMATICS, Plant
 #: Stand-in resolution for "no quantisation" (counts_per_rev = 0): 2^50 counts per
 #: revolution, 5.6e-15 rad, below what a float64 angle of order 1 resolves anyway.
 IDEAL_COUNTS = float(2**50)
+
+ArmT = TypeVar("ArmT", bound="SimulatedArm")
 
 
 def per_joint_array(value: ArrayLike, n: int, name: str, dtype: Any = np.float64) -> NDArray:
@@ -95,6 +97,59 @@ def arm_kwargs(cfg: Any) -> dict[str, Any]:
         "delay_samples": per_joint(a.delay_samples, n),
         "expected_joints": n,
     }
+
+
+def choose_joints(
+    joints: Sequence[tuple[str, str]], joint_names: Sequence[str] | None, expected: int | None, urdf: str
+) -> list[int]:
+    """The actuated joints: their indexes in ``joints``, the engine's joints in URDF
+    order as (name, kind), kind "revolute", "fixed" or another word.
+
+    Named joints must exist, be revolute and come in the URDF's order; unnamed,
+    every revolute joint is actuated (``expected`` of them). Every movable joint
+    must be actuated: an unactuated one would swing freely under the arm (and the
+    PyBullet plant's armature correction, which spans every movable joint, would
+    be wrong). Each refusal is one ConfigError line.
+    """
+    names = [name for name, _ in joints]
+    movable = [i for i, (_, kind) in enumerate(joints) if kind != "fixed"]
+    if joint_names is None:
+        chosen = [i for i in movable if joints[i][1] == "revolute"]
+        if expected is not None and len(chosen) != expected:
+            raise ConfigError(
+                f"plant.joint_names: the URDF has {len(chosen)} revolute joints "
+                f"({', '.join(names[i] for i in chosen)}); name the {expected} to control"
+            )
+    else:
+        by_name = {name: i for i, name in enumerate(names)}
+        missing = [nm for nm in joint_names if nm not in by_name]
+        if missing:
+            raise ConfigError(
+                f"plant.joint_names: no joint {missing[0]!r} in {urdf}; it has {', '.join(names)}"
+            )
+        chosen = [by_name[nm] for nm in joint_names]
+    for i in chosen:
+        if joints[i][1] != "revolute":
+            raise ConfigError(f"plant.joint_names: joint {names[i]!r} is not revolute")
+    if chosen != sorted(chosen):
+        raise ConfigError("plant.joint_names: list the joints in the URDF's order")
+    extra = [names[i] for i in movable if i not in chosen]
+    if extra:
+        raise ConfigError(
+            f"plant.joint_names: the URDF has movable joints that are not actuated: {', '.join(extra)}"
+        )
+    return chosen
+
+
+def build_arm(cls: type[ArmT], cfg: Any, h: float, **engine: Any) -> ArmT:
+    """``cls`` built from a validated ``UrdfArmConfig`` table plus the engine's own
+    keywords; a bad value is one :class:`ConfigError` line."""
+    try:
+        return cls(cfg.urdf, h, **engine, **arm_kwargs(cfg))
+    except ValueError as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise ConfigError(f"plant: {exc}") from None
 
 
 class SimulatedArm(Plant):

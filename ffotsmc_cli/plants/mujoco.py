@@ -72,7 +72,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ffotsmc_cli.config.types import ConfigError
-from ffotsmc_cli.plants.arm_model import SimulatedArm, arm_kwargs
+from ffotsmc_cli.plants.arm_model import SimulatedArm, build_arm, choose_joints
 
 _INTEGRATORS = {
     "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
@@ -236,32 +236,9 @@ class MuJoCoArm(SimulatedArm):
         m = self.model
         hinge = mujoco.mjtJoint.mjJNT_HINGE
         names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(m.njnt)]
-        by_name = {nm: j for j, nm in enumerate(names)}
-        if joint_names is None:
-            chosen = [j for j in range(m.njnt) if m.jnt_type[j] == hinge]
-            if expected is not None and len(chosen) != expected:
-                raise ConfigError(
-                    f"plant.joint_names: the URDF has {len(chosen)} revolute joints "
-                    f"({', '.join(names[j] for j in chosen)}); name the {expected} to control"
-                )
-        else:
-            missing = [nm for nm in joint_names if nm not in by_name]
-            if missing:
-                raise ConfigError(
-                    f"plant.joint_names: no joint {missing[0]!r} in {self.urdf}; it has {', '.join(names)}"
-                )
-            chosen = [by_name[nm] for nm in joint_names]
-        for j in chosen:
-            if m.jnt_type[j] != hinge:
-                raise ConfigError(f"plant.joint_names: joint {names[j]!r} is not revolute")
-        if chosen != sorted(chosen):
-            raise ConfigError("plant.joint_names: list the joints in the URDF's order")
-        extra = [names[j] for j in range(m.njnt) if j not in chosen]
-        if extra:
-            # As for PyBullet: an unactuated joint would move freely under the arm.
-            raise ConfigError(
-                f"plant.joint_names: the URDF has movable joints that are not actuated: {', '.join(extra)}"
-            )
+        kinds = ["revolute" if m.jnt_type[j] == hinge else "other" for j in range(m.njnt)]
+        # (The URDF's fixed joints are no joints in MuJoCo: their links are welded.)
+        chosen = choose_joints(list(zip(names, kinds, strict=True)), joint_names, expected, self.urdf)
         # Every joint is an actuated hinge, in tree order: their qpos and dofs are 0 .. n-1.
         self.n_joints = len(chosen)
         self.joint_names = [names[j] for j in chosen]
@@ -411,17 +388,12 @@ class MuJoCoArm(SimulatedArm):
 def from_config(plant_cfg: Any, h: float) -> MuJoCoArm:
     """The plant of a validated ``[plant] type = "mujoco"`` section."""
     cfg = plant_cfg
-    try:
-        return MuJoCoArm(
-            cfg.urdf,
-            h,
-            integrator=cfg.integrator,
-            frictionloss=cfg.frictionloss,
-            solver_iterations=cfg.solver_iterations,
-            solver_tolerance=cfg.solver_tolerance,
-            **arm_kwargs(cfg),
-        )
-    except ValueError as exc:
-        if isinstance(exc, ConfigError):
-            raise
-        raise ConfigError(f"plant: {exc}") from None
+    return build_arm(
+        MuJoCoArm,
+        cfg,
+        h,
+        integrator=cfg.integrator,
+        frictionloss=cfg.frictionloss,
+        solver_iterations=cfg.solver_iterations,
+        solver_tolerance=cfg.solver_tolerance,
+    )

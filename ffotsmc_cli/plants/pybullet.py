@@ -63,7 +63,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ffotsmc_cli.config.types import ConfigError
-from ffotsmc_cli.plants.arm_model import SimulatedArm, arm_kwargs
+from ffotsmc_cli.plants.arm_model import SimulatedArm, build_arm, choose_joints
 
 
 def _import_pybullet():  # noqa: ANN202
@@ -170,35 +170,17 @@ class PyBulletArm(SimulatedArm):
         infos = [
             p.getJointInfo(body, j, physicsClientId=c) for j in range(p.getNumJoints(body, physicsClientId=c))
         ]
-        by_name = {info[1].decode(): info for info in infos}
-        movable = [info for info in infos if info[2] != p.JOINT_FIXED]
-        if joint_names is None:
-            chosen = [info for info in movable if info[2] == p.JOINT_REVOLUTE]
-            if expected is not None and len(chosen) != expected:
-                raise ConfigError(
-                    f"plant.joint_names: the URDF has {len(chosen)} revolute joints "
-                    f"({', '.join(i[1].decode() for i in chosen)}); name the {expected} to control"
-                )
-        else:
-            missing = [nm for nm in joint_names if nm not in by_name]
-            if missing:
-                raise ConfigError(
-                    f"plant.joint_names: no joint {missing[0]!r} in {self.urdf}; it has {', '.join(by_name)}"
-                )
-            chosen = [by_name[nm] for nm in joint_names]
-        for info in chosen:
-            if info[2] != p.JOINT_REVOLUTE:
-                raise ConfigError(f"plant.joint_names: joint {info[1].decode()!r} is not revolute")
-        idx = [info[0] for info in chosen]
-        if idx != sorted(idx):
-            raise ConfigError("plant.joint_names: list the joints in the URDF's order")
-        extra = [info[1].decode() for info in movable if info[0] not in idx]
-        if extra:
-            # The mass matrix and inverse dynamics cover every movable joint; an
-            # unactuated one would make the armature correction wrong.
-            raise ConfigError(
-                f"plant.joint_names: the URDF has movable joints that are not actuated: {', '.join(extra)}"
+        kinds = {p.JOINT_REVOLUTE: "revolute", p.JOINT_FIXED: "fixed"}
+        chosen = [
+            infos[i]
+            for i in choose_joints(
+                [(info[1].decode(), kinds.get(info[2], "other")) for info in infos],
+                joint_names,
+                expected,
+                self.urdf,
             )
+        ]
+        idx = [info[0] for info in chosen]
         self._idx = idx
         self.n_joints = len(idx)
         self.joint_names = [info[1].decode() for info in chosen]
@@ -417,15 +399,4 @@ class PyBulletArm(SimulatedArm):
 def from_config(plant_cfg: Any, h: float) -> PyBulletArm:
     """The plant of a validated ``[plant] type = "pybullet"`` section."""
     cfg = plant_cfg
-    try:
-        return PyBulletArm(
-            cfg.urdf,
-            h,
-            gui=cfg.gui,
-            mass_matrix_period=cfg.mass_matrix_period,
-            **arm_kwargs(cfg),
-        )
-    except ValueError as exc:
-        if isinstance(exc, ConfigError):
-            raise
-        raise ConfigError(f"plant: {exc}") from None
+    return build_arm(PyBulletArm, cfg, h, gui=cfg.gui, mass_matrix_period=cfg.mass_matrix_period)
