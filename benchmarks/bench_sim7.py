@@ -19,13 +19,17 @@ ratio survives a machine that other work slows down:
 4. ``ffotsmc run`` of the MuJoCo config against the default run (PyBullet),
    process start to exit (target: MuJoCo < 0.7x).
 
-Not a test: numbers depend on the machine and on what else runs on it.
+The cases of 1, 3 and 4 take turns within each repeat, and 3 and 4 also give
+the processes' CPU time, which a machine shared with other work inflates less
+than the wall time. Not a test: numbers depend on the machine and on what else
+runs on it.
 """
 
 from __future__ import annotations
 
 import argparse
 import gc
+import resource
 import subprocess
 import sys
 import tempfile
@@ -66,15 +70,21 @@ def with_plant(exp: Experiment, **plant) -> Experiment:
     return exp.model_copy(update={"plant": p})
 
 
-def best_rtf(exp: Experiment, text: str, variant: str, repeats: int, log: Path) -> tuple[float, float, str]:
-    best, wall, status = 0.0, 0.0, ""
+def best_rtf(
+    cases: list[tuple[str, str, Experiment, str]], variant: str, repeats: int, tmp: Path
+) -> dict[str, tuple[float, float, str]]:
+    """Best real-time factor, its loop wall time and the status of each case, the
+    cases taking turns (a load that comes and goes falls on all of them alike)."""
+    best = {key: (0.0, 0.0, "") for key, *_ in cases}
     for _ in range(repeats):
-        gc.collect()
-        res = run_experiment(exp, text, variant=variant, log_path=log, progress=False, overwrite=True)
-        status = f"{res.status}, {res.samples} samples"
-        if res.real_time_factor > best:
-            best, wall = res.real_time_factor, res.wall_s
-    return best, wall, status
+        for key, _label, exp, text in cases:
+            gc.collect()
+            res = run_experiment(
+                exp, text, variant=variant, log_path=tmp / f"{key}.mcap", progress=False, overwrite=True
+            )
+            if res.real_time_factor > best[key][0]:
+                best[key] = (res.real_time_factor, res.wall_s, f"{res.status}, {res.samples} samples")
+    return best
 
 
 def breakdown(exp: Experiment, variant: str, log_path: Path, tmp: Path) -> dict[str, float]:
@@ -139,18 +149,26 @@ def breakdown(exp: Experiment, variant: str, log_path: Path, tmp: Path) -> dict[
     return out
 
 
-def process_wall(args: list[str], repeats: int) -> tuple[float, int]:
-    """Best start-to-exit wall time (s) of ``python -m ffotsmc_cli.cli ARGS``, and its exit code."""
-    best, rc = float("inf"), 0
+def process_times(commands: dict[str, list[str]], repeats: int) -> dict[str, tuple[float, float]]:
+    """Best start-to-exit wall time and CPU time (s) of ``python -m ffotsmc_cli.cli ARGS``
+    per command, the commands taking turns (ABAB...), so that a load that comes and
+    goes on a shared machine falls on all of them alike. CPU time: user + system of
+    the process and its workers."""
+    best = {key: (float("inf"), float("inf")) for key in commands}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        proc = subprocess.run(
-            [sys.executable, "-m", "ffotsmc_cli.cli", *args], cwd=ROOT, capture_output=True, text=True
-        )
-        best, rc = min(best, time.perf_counter() - t0), proc.returncode
-        if rc != 0:
-            print(f"  (exit {rc}: {proc.stderr.strip()[-200:]})")
-    return best, rc
+        for key, args in commands.items():
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t0 = time.perf_counter()
+            proc = subprocess.run(
+                [sys.executable, "-m", "ffotsmc_cli.cli", *args], cwd=ROOT, capture_output=True, text=True
+            )
+            wall = time.perf_counter() - t0
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+            if proc.returncode != 0:
+                print(f"  ({key}: exit {proc.returncode}: {proc.stderr.strip()[-200:]})")
+            best[key] = (min(best[key][0], wall), min(best[key][1], cpu))
+    return best
 
 
 def main() -> None:
@@ -173,10 +191,11 @@ def main() -> None:
             ("pybullet-m1", "PyBullet, matrices every period", with_plant(pb, mass_matrix_period=1), pb_text),
         ]
         print(f"\n{'case':40s} {'RTF':>7s} {'wall s':>7s} {'us/tick':>8s}  status")
-        rtf: dict[str, float] = {}
-        for key, label, e, text in cases:
-            rtf[key], wall, status = best_rtf(e, text, args.variant, args.repeats, tmp / f"{key}.mcap")
-            print(f"{label:40s} {rtf[key]:6.1f}x {wall:7.2f} {1e6 * h / rtf[key]:8.1f}  {status}")
+        results = best_rtf(cases, args.variant, args.repeats, tmp)
+        rtf = {key: r[0] for key, r in results.items()}
+        for key, label, *_ in cases:
+            r, wall, status = results[key]
+            print(f"{label:40s} {r:6.1f}x {wall:7.2f} {1e6 * h / r:8.1f}  {status}")
         print(
             f"MuJoCo / PyBullet real-time factor: {rtf['mujoco'] / rtf['pybullet']:.2f}x "
             f"(targets: MuJoCo >= 50x, PyBullet >= 24x)"
@@ -190,20 +209,22 @@ def main() -> None:
             print(f"  {'the loop around them (best run - sum)':44s} {loop:6.1f}")
         print("  budget for 50x: 40 us per tick for everything")
 
-        print("\nprocess start to exit, best of", args.repeats)
-        compare_s = {}
-        for engine, path in CONFIGS.items():
-            cmd = ["compare", str(path), "--variants", "all", "--format", "json", "--log-dir", str(tmp)]
-            compare_s[engine], _ = process_wall(cmd, args.repeats)
-            print(f"  compare --variants all, {engine:8s} {compare_s[engine]:6.2f} s   (target <= 3 s)")
-        run_s = {}
-        for engine, cfg in (("mujoco", str(CONFIGS["mujoco"])), ("pybullet", None)):
-            cmd = ["run", *([cfg] if cfg else []), "-q", "--force", "--log", str(tmp / "run.mcap")]
-            run_s[engine], _ = process_wall(cmd, args.repeats)
-            label = "run sim-iiwa-mujoco/assembly" if cfg else "run (default: sim-iiwa/assembly)"
-            print(f"  {label:35s} {run_s[engine]:6.2f} s")
-        print(f"  MuJoCo / default run: {run_s['mujoco'] / run_s['pybullet']:.2f}x   (target < 0.7x)")
-
+        print(f"\nprocess start to exit, best of {args.repeats} (wall s, CPU s)")
+        every = ["--variants", "all", "--format", "json", "--log-dir", str(tmp)]
+        commands = {f"compare {engine}": ["compare", str(path), *every] for engine, path in CONFIGS.items()}
+        times = process_times(commands, args.repeats)
+        for key, (wall, cpu) in times.items():
+            print(f"  {key + ' --variants all':35s} {wall:6.2f} {cpu:6.2f}   (target <= 3 s wall)")
+        log = ["-q", "--force", "--log", str(tmp / "run.mcap")]
+        commands = {
+            "run sim-iiwa-mujoco/assembly": ["run", str(CONFIGS["mujoco"]), *log],
+            "run (default)": ["run", *log],
+        }
+        times = process_times(commands, args.repeats)
+        for key, (wall, cpu) in times.items():
+            print(f"  {key:35s} {wall:6.2f} {cpu:6.2f}")
+        (mw, mc), (pw, pc) = times.values()
+        print(f"  MuJoCo / default run: {mw / pw:.2f}x wall, {mc / pc:.2f}x CPU   (target < 0.7x)")
 
 if __name__ == "__main__":
     main()
