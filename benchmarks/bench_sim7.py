@@ -72,18 +72,25 @@ def with_plant(exp: Experiment, **plant) -> Experiment:
 
 def best_rtf(
     cases: list[tuple[str, str, Experiment, str]], variant: str, repeats: int, tmp: Path
-) -> dict[str, tuple[float, float, str]]:
-    """Best real-time factor, its loop wall time and the status of each case, the
-    cases taking turns (a load that comes and goes falls on all of them alike)."""
-    best = {key: (0.0, 0.0, "") for key, *_ in cases}
+) -> dict[str, tuple[float, float, float, str]]:
+    """Best real-time factor, its loop wall time, the best real-time factor from
+    CPU time and the status of each case, the cases taking turns (a load that
+    comes and goes falls on all of them alike)."""
+    best = {key: (0.0, 0.0, 0.0, "") for key, *_ in cases}
     for _ in range(repeats):
         for key, _label, exp, text in cases:
             gc.collect()
+            cpu0 = time.process_time()
             res = run_experiment(
                 exp, text, variant=variant, log_path=tmp / f"{key}.mcap", progress=False, overwrite=True
             )
-            if res.real_time_factor > best[key][0]:
-                best[key] = (res.real_time_factor, res.wall_s, f"{res.status}, {res.samples} samples")
+            # CPU time of the whole run, its setup included: a lower bound of the
+            # real-time factor that waiting for a busy CPU does not lower further.
+            cpu_rtf = res.duration_s / (time.process_time() - cpu0)
+            r, wall, c, status = best[key]
+            if res.real_time_factor > r:
+                r, wall, status = res.real_time_factor, res.wall_s, f"{res.status}, {res.samples} samples"
+            best[key] = (r, wall, max(c, cpu_rtf), status)
     return best
 
 
@@ -190,12 +197,13 @@ def main() -> None:
             ("pybullet-1", "PyBullet, substeps 1", with_plant(pb, substeps=1), pb_text),
             ("pybullet-m1", "PyBullet, matrices every period", with_plant(pb, mass_matrix_period=1), pb_text),
         ]
-        print(f"\n{'case':40s} {'RTF':>7s} {'wall s':>7s} {'us/tick':>8s}  status")
+        print(f"\n{'case':40s} {'RTF':>7s} {'wall s':>7s} {'us/tick':>8s} {'CPU RTF':>8s}  status")
         results = best_rtf(cases, args.variant, args.repeats, tmp)
         rtf = {key: r[0] for key, r in results.items()}
         for key, label, *_ in cases:
-            r, wall, status = results[key]
-            print(f"{label:40s} {r:6.1f}x {wall:7.2f} {1e6 * h / r:8.1f}  {status}")
+            r, wall, cpu_rtf, status = results[key]
+            print(f"{label:40s} {r:6.1f}x {wall:7.2f} {1e6 * h / r:8.1f} {cpu_rtf:7.1f}x  {status}")
+        print("(RTF: loop wall time, as `ffotsmc run` reports it; CPU RTF: CPU time of the whole run)")
         print(
             f"MuJoCo / PyBullet real-time factor: {rtf['mujoco'] / rtf['pybullet']:.2f}x "
             f"(targets: MuJoCo >= 50x, PyBullet >= 24x)"
