@@ -78,7 +78,7 @@ BAD_CONFIGS = [
     ),
     ("missing_key", lambda t: t.replace("eta = 10.0\n", ""), ["controller.eta", "missing"]),
     ("wrong_type", lambda t: t.replace("eta = 10.0", 'eta = "fast"'), ["controller.eta", "fast"]),
-    ("unknown_plant", lambda t: t.replace('type = "siso"', 'type = "mujoco"'), ["plant", "mujoco"]),
+    ("unknown_plant", lambda t: t.replace('type = "siso"', 'type = "gazebo"'), ["plant", "gazebo"]),
     (
         "negative_h",
         lambda t: t.replace("sample_time_s = 0.002", "sample_time_s = -0.002"),
