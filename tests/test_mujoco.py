@@ -303,3 +303,22 @@ def test_a_diverging_arm_stays_diverged_and_mujoco_writes_no_file(tmp_path, monk
     assert any("Nan, Inf or huge value" in w for w in engine.WARNINGS)
     assert list(tmp_path.iterdir()) == []  # no MUJOCO_LOG.TXT
     assert "WARNING" not in capfd.readouterr().err
+
+
+def test_identify_on_mujoco_finds_the_arms_inertia_and_the_shipped_mo():
+    from ffotsmc_cli.run.identify import identify
+
+    exp, _ = load_experiment(MJ_CONFIG)
+    result = identify(exp, duration_s=10.0, passes=1)  # the shipped Mo: 40 s, 3 passes
+    mo = np.array([f.Mo for f in result.fits])
+    assert all(f.r2 > 0.9 for f in result.fits), [f.r2 for f in result.fits]
+    # Mo of eq. (2) is the diagonal of the arm's inertia at the pose, rotor included
+    # (run/identify.py); MuJoCo's M(q) says what that is (measured: within 8.4 %).
+    a = make_lockstep_plant(exp)
+    try:
+        diag = np.diag(a.mass_matrix(result.pose))
+    finally:
+        a.close()
+    assert np.allclose(mo, diag, rtol=0.15), (mo, diag)
+    # And the config's Mo, identified the same way with a longer excitation (measured: 2.8 %).
+    assert np.allclose(mo, exp.controller.Mo, rtol=0.05), (mo, exp.controller.Mo)
