@@ -24,19 +24,21 @@ engine between two engine-independent halves, both here in :class:`SimulatedArm`
   mass matrix, MuJoCo natively), and ``tests/test_mujoco.py`` checks that the
   two give the same motion.
 
-Where perturbations of the arm go (one place each, for both engines): sensor
-noise and extra measurement delay in :meth:`_sample` / the ring buffers of
-:meth:`_init_model`; an external torque disturbance in :meth:`_actuate`, added
-to ``tau_joint`` only (a disturbance is not something the drive applied, so
-``tau_applied`` stays the drive's); a payload at the end effector changes the
-link's inertia, which only the engine can do -- a parameter here and one
-``_set_payload`` hook per engine. The engines stay bit-identical to their own
-behaviour as long as a perturbation is off.
+Where perturbations of the arm go, one place each for both engines: sensor
+noise and extra measurement delay in :meth:`_sample` and the ring buffers of
+:meth:`_init_model` (or around the plant, for what only changes the signals);
+an external torque disturbance in :meth:`_actuate`, added to ``tau_joint``
+only (it is not something the drive applied, so ``tau_applied``, and with it
+the log and the SPO, stay the drive's); a payload at the end effector changes a
+link's inertia, which only the engine can do: a parameter here and one hook per
+engine. With a perturbation off, each engine must stay bit-identical to itself.
 
 Each engine implements :meth:`_advance` (hold ``tau_joint`` over one period and
 return the true joint positions and end effector of the new state), its own
 ``reset``, ``forward_kinematics``, ``mass_matrix``, ``true_state``, ``close``
-and ``_physics_metadata``.
+and ``_physics_metadata``. What both do alike when they are built is here too:
+:func:`choose_joints` (which URDF joints are actuated), :func:`arm_kwargs` and
+:func:`build_arm` (from the ``[plant]`` table to the plant).
 """
 
 from __future__ import annotations
