@@ -94,14 +94,30 @@ BAD_CONFIGS = [
     ("empty", lambda t: "", ["name", "missing"]),
     ("boolean_gain", lambda t: t.replace("k3 = 0.01", "k3 = true"), ["controller.k3", "True"]),
     ("empty_list", lambda t: t.replace("k1 = 20.0", "k1 = []"), ["controller.k1", "at least 1"]),
-    ("duration_too_long", lambda t: t.replace("duration_s = 5.0", "duration_s = 1e12"), ["run.duration_s", "1e7 samples"]),
-    ("duration_below_h", lambda t: t.replace("duration_s = 5.0", "duration_s = 1e-9"), ["run.duration_s", "1e-09"]),
+    (
+        "duration_too_long",
+        lambda t: t.replace("duration_s = 5.0", "duration_s = 1e12"),
+        ["run.duration_s", "1e7 samples"],
+    ),
+    (
+        "duration_below_h",
+        lambda t: t.replace("duration_s = 5.0", "duration_s = 1e-9"),
+        ["run.duration_s", "1e-09"],
+    ),
     # c/m = 358 1/s at h = 10 ms: one RK4 step per period would blow up (lambda dt = 3.6)
-    ("rk4_unstable", lambda t: t.replace("sample_time_s = 0.002", "sample_time_s = 0.01").replace(
-        "v0 = 0.0", "v0 = 0.0\nsubsteps = 1"), ["plant.substeps", "substeps >= 2", "given: 1"]),
+    (
+        "rk4_unstable",
+        lambda t: t.replace("sample_time_s = 0.002", "sample_time_s = 0.01").replace(
+            "v0 = 0.0", "v0 = 0.0\nsubsteps = 1"
+        ),
+        ["plant.substeps", "substeps >= 2", "given: 1"],
+    ),
     # (16) with g1/eps < eta^2 is unstable (Routh-Hurwitz): refused, not run
-    ("spo_unstable", lambda t: t.replace("eps = 1e-3", "eps = 1e-3\ng1 = 0.05\ng2 = 0.1"),
-     ["g1/eps > eta^2", "g1 = 0.05"]),
+    (
+        "spo_unstable",
+        lambda t: t.replace("eps = 1e-3", "eps = 1e-3\ng1 = 0.05\ng2 = 0.1"),
+        ["g1/eps > eta^2", "g1 = 0.05"],
+    ),
 ]
 
 
@@ -264,9 +280,22 @@ def test_sigint_stops_a_comparison_and_starts_no_further_run(tmp_path, fig3_text
     cfg = write_config(tmp_path, short(fig3_text, 600.0))
     logs = tmp_path / "logs"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "ffotsmc_cli.cli", "compare", str(cfg), "--variants", "all", "-j", "1",
-         "--log-dir", str(logs)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        [
+            sys.executable,
+            "-m",
+            "ffotsmc_cli.cli",
+            "compare",
+            str(cfg),
+            "--variants",
+            "all",
+            "-j",
+            "1",
+            "--log-dir",
+            str(logs),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
     deadline = time.monotonic() + 60
     while not list(logs.glob("*/*.mcap")) and time.monotonic() < deadline:

@@ -382,7 +382,24 @@ def load_experiment(path: str | Path, overrides: Sequence[Any] = ()) -> tuple[Ex
     if isinstance(data.get("sweep"), dict):
         raise ConfigError(f"{p}: is a sweep file, not an experiment; run it with `ffotsmc sweep {p}`")
     if overrides:
-        data = apply_overrides(data, overrides)
+        data = apply_overrides(data, overrides, _default_resolver(str(p), p.resolve().parent))
         text = effective_text(data, overrides, str(p))
     exp = parse_experiment(data, str(p), p.resolve().parent)
     return exp, text
+
+
+def _default_resolver(source: str, base_dir: Path):  # noqa: ANN202
+    """For ``KEY*=F`` on a key the file leaves out: its value in the validated document
+    (the model's default), as plain TOML data; None where there is none."""
+
+    def resolve(data: dict[str, Any], path: list[str]) -> Any:
+        node: Any = parse_experiment(data, source, base_dir)
+        for part in path:
+            node = getattr(node, part, None)
+            if node is None:
+                return None
+        if isinstance(node, (int, float, list)) and not isinstance(node, bool):
+            return list(node) if isinstance(node, list) else node
+        return None
+
+    return resolve

@@ -14,6 +14,7 @@ from pydantic import Field
 
 from ffotsmc_cli.config.pybullet import UrdfArmConfig
 
+
 class MuJoCoPlantConfig(UrdfArmConfig):
     """[plant] type = "mujoco": a URDF arm in MuJoCo, torque-controlled at h."""
 

@@ -22,7 +22,7 @@ import copy
 import math
 import re
 import tomllib
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -107,27 +107,32 @@ def _combine(value: Any, operand: float, op: str, key: str) -> Any:
     raise ConfigError(f"--set {key}{op}: {key} holds {value!r}, not a number or a list of numbers")
 
 
-def apply_override(data: dict[str, Any], ov: Override) -> None:
-    """Apply one override to a parsed TOML document, in place."""
+def apply_override(
+    data: dict[str, Any], ov: Override, default: Callable[[list[str]], Any] | None = None
+) -> None:
+    """Apply one override to a parsed TOML document, in place.
+
+    ``default(path)`` gives the value a key has when the file leaves it out (the
+    model's default), so ``*=`` and ``+=`` work on keys the file does not write."""
     node: Any = data
     *parents, leaf = ov.path
     for i, part in enumerate(parents):
         child = node.get(part)
         if child is None:
-            if ov.op != "=":
-                raise ConfigError(f"--set {ov.key}{ov.op}: {'.'.join(ov.path[: i + 1])} is not in the config")
             child = node[part] = {}
         elif not isinstance(child, dict):
             raise ConfigError(f"--set {ov.key}: {'.'.join(ov.path[: i + 1])} is a value, not a table")
         node = child
+    if ov.op != "=" and leaf not in node:
+        value = default(ov.path) if default is not None else None
+        if value is None:
+            raise ConfigError(
+                f"--set {ov.key}{ov.op}: {'.'.join(ov.path)} is not in the config (nothing to change)"
+            )
+        node[leaf] = value
     idx = ov.index
     if idx is None:
-        if ov.op != "=":
-            if leaf not in node:
-                raise ConfigError(f"--set {ov.key}{ov.op}: {ov.key} is not in the config (nothing to change)")
-            node[leaf] = _combine(node[leaf], ov.value, ov.op, ov.key)
-        else:
-            node[leaf] = ov.value
+        node[leaf] = _combine(node[leaf], ov.value, ov.op, ov.key) if ov.op != "=" else ov.value
         return
     seq = node.get(leaf)
     if not isinstance(seq, list):
@@ -140,11 +145,14 @@ def apply_override(data: dict[str, Any], ov: Override) -> None:
     seq[idx] = _combine(seq[idx], ov.value, ov.op, ov.key) if ov.op != "=" else ov.value
 
 
-def apply_overrides(data: dict[str, Any], overrides: Sequence[Override]) -> dict[str, Any]:
-    """A deep copy of ``data`` with every override applied in order."""
+def apply_overrides(
+    data: dict[str, Any], overrides: Sequence[Override], default: Callable[[list[str]], Any] | None = None
+) -> dict[str, Any]:
+    """A deep copy of ``data`` with every override applied in order (``default``: see
+    :func:`apply_override`; it is asked about the document as changed so far)."""
     out = copy.deepcopy(data)
     for ov in overrides:
-        apply_override(out, ov)
+        apply_override(out, ov, None if default is None else (lambda path, d=out: default(d, path)))
     return out
 
 

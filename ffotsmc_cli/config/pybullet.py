@@ -131,6 +131,11 @@ class UrdfArmConfig(_Model):
     #: same first-period response.
     substeps: int = Field(2, ge=1, le=100)
     actuator: ActuatorConfig = Field(default_factory=ActuatorConfig)
+    #: The true arm heavier than its URDF, unknown to the controller (perturbations,
+    #: docs/config.md): a point mass at the end-effector link's centre of mass (kg)
+    #: and a factor on every link's mass and inertia.
+    payload_kg: float = Field(0.0, ge=0, le=1000)
+    link_mass_scale: float = Field(1.0, gt=0, le=100)
 
     @field_validator("urdf")
     @classmethod

@@ -53,7 +53,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ffotsmc_cli.config.types import ConfigError
-from ffotsmc_cli.plants.base import KINEMATICS, Plant
+from ffotsmc_cli.plants.base import EXTERNAL_TORQUE, KINEMATICS, Plant
 
 #: Stand-in resolution for "no quantisation" (counts_per_rev = 0): 2^50 counts per
 #: revolution, 5.6e-15 rad, below what a float64 angle of order 1 resolves anyway.
@@ -147,7 +147,13 @@ def build_arm(cls: type[ArmT], cfg: Any, h: float, **engine: Any) -> ArmT:
     """``cls`` built from a validated ``UrdfArmConfig`` table plus the engine's own
     keywords; a bad value is one :class:`ConfigError` line."""
     try:
-        return cls(cfg.urdf, h, **engine, **arm_kwargs(cfg))
+        arm = cls(cfg.urdf, h, **engine, **arm_kwargs(cfg))
+        try:
+            arm.set_inertial(cfg.payload_kg, cfg.link_mass_scale)
+        except BaseException:
+            arm.close()
+            raise
+        return arm
     except ValueError as exc:
         if isinstance(exc, ConfigError):
             raise
@@ -163,7 +169,15 @@ class SimulatedArm(Plant):
     :meth:`_advance` (module docstring).
     """
 
-    capabilities = frozenset({KINEMATICS})
+    capabilities = frozenset({KINEMATICS, EXTERNAL_TORQUE})
+
+    #: The true arm's deviation from its URDF (``set_inertial``): a point mass at the
+    #: end-effector link's centre of mass (kg), and a factor on every link's mass
+    #: and inertia. The controller's Mo is not told.
+    payload_kg: float = 0.0
+    link_mass_scale: float = 1.0
+    #: External torque (N m) added on the joints (``set_external_torque``); None: none.
+    _ext: NDArray[np.float64] | None = None
 
     urdf: str
     end_effector_link: str
@@ -254,11 +268,46 @@ class SimulatedArm(Plant):
 
     def _actuate(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
         """The drive: clip ``tau`` to the torque limit into ``_tau_joint``; return the
-        torque applied (NaN passes, so a diverging controller is seen as diverged)."""
+        torque applied (NaN passes, so a diverging controller is seen as diverged).
+
+        With an external torque the joint torque is the drive's plus the external
+        one, and only the drive's is returned (what the SPO (16) is told was applied)."""
         tc = self._tau_joint
-        np.minimum(tau, self._hi, out=tc)
-        np.maximum(tc, self._lo, out=tc)
-        return tc
+        if self._ext is None:
+            np.minimum(tau, self._hi, out=tc)
+            np.maximum(tc, self._lo, out=tc)
+            return tc
+        a = self._applied
+        np.minimum(tau, self._hi, out=a)
+        np.maximum(a, self._lo, out=a)
+        np.add(a, self._ext, out=tc)
+        return a
+
+    def set_external_torque(self, tau_ext: NDArray[np.float64]) -> None:
+        """Add ``tau_ext`` (N m) to the joint torque from the next period on (EXTERNAL_TORQUE)."""
+        if self._ext is None:
+            self._ext = np.zeros(self.n_joints)
+            self._applied = np.zeros(self.n_joints)
+        self._ext[:] = tau_ext
+
+    def set_inertial(self, payload_kg: float = 0.0, link_mass_scale: float = 1.0) -> None:
+        """Make the true arm differ from its URDF: every link's mass and inertia times
+        ``link_mass_scale``, then ``payload_kg`` added as a point mass at the
+        end-effector link's centre of mass (a compact tool at the flange; no
+        rotational inertia of its own, the same on every engine). Nothing changes
+        when both are at their defaults, so an unperturbed arm stays bit-identical."""
+        if not (payload_kg >= 0 and link_mass_scale > 0):
+            raise ValueError(
+                f"payload_kg must be >= 0 and link_mass_scale > 0, got {payload_kg}, {link_mass_scale}"
+            )
+        if payload_kg == 0.0 and link_mass_scale == 1.0:
+            return
+        self.payload_kg, self.link_mass_scale = float(payload_kg), float(link_mass_scale)
+        self._change_inertial(self.payload_kg, self.link_mass_scale)
+
+    def _change_inertial(self, payload_kg: float, link_mass_scale: float) -> None:
+        """The engine's part of :meth:`set_inertial`."""
+        raise NotImplementedError(f"{type(self).__name__} cannot change its links' inertia")
 
     def _reset_sensors(self, q: Sequence[float] | NDArray[np.float64], ee: ArrayLike) -> None:
         """Fill the sensor history with the reading of the state (q, ee), at rest."""
@@ -331,7 +380,11 @@ class SimulatedArm(Plant):
         return {"time_step_s": self.h / self.substeps, "substeps": self.substeps}
 
     def _actuator_metadata(self) -> dict[str, Any]:
+        extra = {}
+        if self.payload_kg or self.link_mass_scale != 1.0:
+            extra = {"payload_kg": self.payload_kg, "link_mass_scale": self.link_mass_scale}
         return {
+            **extra,
             "rotor_inertia": self.rotor_inertia.tolist(),
             "viscous": self.viscous.tolist(),
             "coulomb": self.coulomb.tolist(),

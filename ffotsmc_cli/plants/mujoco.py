@@ -285,6 +285,16 @@ class MuJoCoArm(SimulatedArm):
             mujoco.mj_kinematics(m, d)
         self._reset_sensors(self._qpos, self._true_ee())
 
+    def _change_inertial(self, payload_kg: float, link_mass_scale: float) -> None:
+        """``set_inertial``: MuJoCo's body masses and inertias (body 0 is the world), the
+        payload on the end-effector body at its centre of mass; then the derived constants."""
+        m = self.model
+        m.body_mass[1:] *= link_mass_scale
+        m.body_inertia[1:] *= link_mass_scale
+        m.body_mass[self._ee] += payload_kg
+        mujoco.mj_setConst(m, self.data)
+        self.reset(self._qpos.copy(), self._qvel.copy())  # (the kinematics data share the model)
+
     def _true_ee(self) -> NDArray[np.float64]:
         if self._has_offset:
             np.matmul(self._ee_rot, self._off, out=self._ee_buf)

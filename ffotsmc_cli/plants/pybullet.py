@@ -95,6 +95,21 @@ def _load(client: int, urdf: str) -> int:
         raise ConfigError(f"plant.urdf: PyBullet cannot load {urdf}: {exc}") from None
 
 
+def _scale_links(client: int, body: int, ee: int, payload_kg: float, scale: float) -> None:
+    """Every moving link's mass and inertia times ``scale``; ``payload_kg`` added to
+    link ``ee`` at its centre of mass (PyBullet's link frame is the inertial frame)."""
+    for j in range(p.getNumJoints(body, physicsClientId=client)):
+        info = p.getDynamicsInfo(body, j, physicsClientId=client)
+        mass, inertia = info[0], info[2]
+        p.changeDynamics(
+            body,
+            j,
+            mass=mass * scale + (payload_kg if j == ee else 0.0),
+            localInertiaDiagonal=[v * scale for v in inertia],
+            physicsClientId=client,
+        )
+
+
 class PyBulletArm(SimulatedArm):
     """A URDF arm as a lock-step :class:`~ffotsmc_cli.plants.base.Plant` (see module docstring)."""
 
@@ -294,6 +309,16 @@ class PyBulletArm(SimulatedArm):
                 time.sleep(lag)
         return self._q_list, self._true_ee()
 
+    def _change_inertial(self, payload_kg: float, link_mass_scale: float) -> None:
+        """``set_inertial`` on the simulated body (and on the kinematics client, whose
+        ``mass_matrix`` must describe the same arm)."""
+        clients = [(self._c, self._body)]
+        if self._fk_client is not None:
+            clients.append((self._fk_client, self._fk_body))
+        for c, body in clients:
+            _scale_links(c, body, self._ee, payload_kg, link_mass_scale)
+        self._factor_age = self._refresh_every  # the armature model's matrices: rebuild next step
+
     def _refresh(self) -> None:
         """Rebuild the matrices of the actuator model from M(q) (module docstring).
 
@@ -367,6 +392,8 @@ class PyBulletArm(SimulatedArm):
         if self._fk_client is None:
             self._fk_client = p.connect(p.DIRECT)
             self._fk_body = _load(self._fk_client, self.urdf)
+            if self.payload_kg or self.link_mass_scale != 1.0:
+                _scale_links(self._fk_client, self._fk_body, self._ee, self.payload_kg, self.link_mass_scale)
         c, body, idx, ee = self._fk_client, self._fk_body, self._idx, self._ee
         out = np.empty((q.shape[0], 3))
         off, has_off = self.ee_offset, self._has_offset
