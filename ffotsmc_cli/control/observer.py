@@ -56,6 +56,23 @@ error dynamics at the sample instants, whatever eta, and
 Each step uses the newest measurement y_k with the input u_{k-1} applied over the
 last period, so psi^_k already reflects y_k when the controller computes u_k.
 
+Start (k = 0)
+-------------
+(16) is an initial-value problem; its error dynamics inside the boundary layer are
+linear in (x~1, x~2, psi~), and (17) is their transfer from psi to psi~ with zero
+initial estimation error in x~1 and x~2. The start that matches (17) is therefore
+x^1(0) = x(0), x^2(0) = xdot(0) (the measured velocity): then x~1(0) = x~2(0) = 0,
+and the only initial error is psi~(0) = -psi(0), which (17) removes at its double
+pole -2 eta^2 without ever leaving the boundary layer. psi^(0) = 0 (nothing is known
+of psi before a period has passed), so x^3(0) = eta x^2(0) by (15).
+:meth:`SlidingPerturbationObserver.reset` sets exactly that, and the first
+:meth:`update` comes at k = 1: an update spans one period, and at k = 0 none has
+passed. (Running it at k = 0 as well predicted x^1- = x + h xdot from the reset
+state, an innovation of -h xdot that saturates the layer as soon as |xdot| > eps/h
+= 0.5 rad/s, and put psi^(0) = -30 at eta = 10, -250 at eta = 100, from which the
+loop diverged on a joint started moving. From rest both starts are the same
+numbers, to the bit.)
+
 Design rule for g1, g2, eps (defaults), from eq. (17)
 ------------------------------------------------------
 (17) is the reduced error dynamics, valid when x~1 sits on its boundary layer:
@@ -218,8 +235,15 @@ class SlidingPerturbationObserver:
         v, z = self._v, self._z
         self._views = (v, v[: 4 * n], v[4 * n :], v[: 3 * n], z[: 3 * n], z[2 * n : 3 * n])
 
-    def reset(self, x1: ArrayLike, x2: ArrayLike | None = None, psi: ArrayLike | None = None) -> None:
-        """Start the estimate at the measured position (and velocity, if known)."""
+    def reset(
+        self, x1: ArrayLike, x2: ArrayLike | None = None, psi: ArrayLike | None = None
+    ) -> NDArray[np.float64]:
+        """Start the estimate on the first measurement (t = 0; see "Start" in the module docstring).
+
+        x^1 = x1, x^2 = x2 (the measured velocity; 0 if unknown), psi^ = psi (0
+        unless known) and x^3 = eta x^2 - psi^ / eta, eq. (15). No update follows at
+        t = 0: :meth:`update` spans a period, and none has passed. Returns psi^.
+        """
         n = self.n
         self._v[:n] = x1
         self._v[n : 2 * n] = 0.0 if x2 is None else x2
@@ -227,6 +251,7 @@ class SlidingPerturbationObserver:
         eta = self.gains.eta
         self._z[: 3 * n] = self._v[: 3 * n]
         self._z[3 * n :] = eta * self._z[n : 2 * n] - self._z[2 * n : 3 * n] / eta
+        return self.psi_hat
 
     def update(self, y: ArrayLike, u_prev: ArrayLike) -> NDArray[np.float64]:
         """Advance one period with input ``u_prev`` and the new measurement ``y``.
