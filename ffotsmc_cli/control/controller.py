@@ -286,12 +286,9 @@ class SlidingModeController:
         spo = self.spo
         self._gl.history()  # past parts of all three GL sums (fills past_2n, past_r)
         u_prev = spo.u_slot
-        if self._started:
-            psi_hat = spo.update(x, u_prev)  # (16), with u of the last period
-        else:
-            # t = 0: no period has passed, so there is nothing to predict or correct;
-            # the SPO starts on the first measurement (see SlidingPerturbationObserver.reset).
-            psi_hat = spo.reset(x, xdot)
+        # (16) with u of the last period; at t = 0 no period has passed, so the SPO
+        # starts on the first measurement instead (SlidingPerturbationObserver.reset).
+        psi_hat = spo.update(x, u_prev) if self._started else spo.reset(x, xdot)
         e = subtract(x, x_d, out=d.e)  # (5)
         absolute(e, out=gv)  # g = lambda1 sig(e)^r1
         power(gv, r1, out=gv)
