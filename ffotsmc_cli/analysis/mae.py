@@ -11,8 +11,10 @@ import csv
 import io
 import json
 import math
-from dataclasses import dataclass
 from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -183,30 +185,148 @@ def mae_for_table(status: str, mae: dict[str, float]) -> dict[str, float]:
     return {r: math.nan for r in mae} if status in FAILED_STATUSES else mae
 
 
+@dataclass
+class Candidate:
+    """One run offered to a comparison: its MAE rows and what makes runs comparable."""
+
+    variant: str
+    status: str
+    mae: dict[str, float]
+    revolute: list[bool]
+    #: (plant type, joint names, planned samples, sample time): runs are compared only
+    #: within one such key.
+    key: tuple
+    samples: int
+    planned: int
+    #: The log's file (a column label when variants repeat), "" for a run not from a log.
+    path: str = ""
+    #: Why the log is incomplete (damage, truncation), from the reader.
+    problems: tuple[str, ...] = ()
+    #: How the run ended, in words ("" when it completed or is not known).
+    reason: str = ""
+
+    @property
+    def complete(self) -> bool:
+        return self.status == "completed" and self.samples == self.planned and not self.problems
+
+    def why_incomplete(self) -> str:
+        if self.problems:
+            return "; ".join(self.problems) + f" ({self.samples} of {self.planned} samples)"
+        if self.status != "completed":
+            why = f" ({self.reason})" if self.reason else ""
+            return f"run {self.status}{why}, {self.samples} of {self.planned} samples"
+        return f"completed with {self.samples} of {self.planned} samples"
+
+
+def _column_order(variant: str) -> int:
+    from ffotsmc_cli.control.controller import PAPER_ORDER
+
+    return PAPER_ORDER.index(variant) if variant in PAPER_ORDER else len(PAPER_ORDER)
+
+
+def _labels(cands: list[Candidate]) -> list[str]:
+    """Column labels: the variant, or ``VARIANT (file stem)`` for every column of a
+    variant that occurs more than once (then the parent folder, or a number, if the
+    stems repeat too)."""
+    labels = []
+    for c in cands:
+        same = [o for o in cands if o.variant == c.variant]
+        if len(same) == 1:
+            labels.append(c.variant)
+            continue
+        for name in (
+            lambda o: Path(o.path).stem,
+            lambda o: f"{Path(o.path).parent.name}/{Path(o.path).stem}",
+        ):
+            if len({name(o) for o in same}) == len(same):
+                labels.append(f"{c.variant} ({name(c)})")
+                break
+        else:
+            labels.append(f"{c.variant} (#{same.index(c) + 1})")
+    return labels
+
+
+def comparison_table(cands: Sequence[Candidate], notes: Sequence[str] = ()) -> MaeTable:
+    """The MAE table of the runs that may be ranked against each other, in the paper's order.
+
+    Only complete runs (all planned samples, an intact log) of one plant, joint set,
+    length and sample time are ranked; the largest such group is kept (the first on a
+    tie). A run that diverged or crashed on that experiment is a result and shows as
+    "failed"; every other run is left out, with a note saying why.
+    """
+    out_notes = list(notes)
+    rankable = [c for c in cands if c.complete or c.status in FAILED_STATUSES]
+    for c in cands:
+        if c not in rankable:
+            out_notes.append(f"left out {c.variant}{_where(c)}: {c.why_incomplete()}")
+    groups: dict[tuple, int] = {}
+    for c in rankable:
+        groups[c.key] = groups.get(c.key, 0) + 1
+    keep = max(groups, key=groups.get) if groups else None  # type: ignore[arg-type]
+    chosen = []
+    for c in rankable:
+        if c.key == keep:
+            chosen.append(c)
+        else:
+            out_notes.append(f"left out {c.variant}{_where(c)}: {_describe(c.key)}, not {_describe(keep)}")
+    chosen.sort(key=lambda c: _column_order(c.variant))  # stable: input order within a variant
+    for c in chosen:
+        if c.status in FAILED_STATUSES:
+            why = f" ({c.reason})" if c.reason else ""
+            out_notes.append(f"{c.variant}{_where(c)}: run {c.status}{why}, {c.samples} samples")
+    labels = _labels(chosen)
+    results = {lab: mae_for_table(c.status, c.mae) for lab, c in zip(labels, chosen, strict=True)}
+    return build_table(results, chosen[0].revolute if chosen else None, out_notes)
+
+
+def _where(c: Candidate) -> str:
+    return f" ({Path(c.path).name})" if c.path else ""
+
+
+def _describe(key: tuple) -> str:
+    plant, names, planned, h = key
+    joints = f"{len(names)} joint{'' if len(names) == 1 else 's'}"
+    return f"plant {plant}, {joints}, {planned} samples at {h:g} s"
+
+
+def candidate_from_log(log: Any) -> Candidate:
+    """A :class:`Candidate` from a :class:`~ffotsmc_cli.logs.RunLog`."""
+    e = log.data["e"]
+    ee_err = log.data["ee"] - log.data["ee_d"] if log.has_ee else None
+    try:
+        planned = int(log.meta.get("planned_samples", log.samples))
+    except ValueError:
+        planned = -1
+    return Candidate(
+        variant=log.variant,
+        status=log.status,
+        mae=mae_deg_mm(e, log.revolute, log.joint_names, ee_err),
+        revolute=list(log.revolute),
+        key=(log.meta.get("plant", "?"), tuple(log.joint_names), planned, log.sample_time_s),
+        samples=log.samples,
+        planned=planned,
+        path=str(log.path),
+        problems=tuple(log.problems),
+        reason=(log.end or {}).get("reason", ""),
+    )
+
+
+def candidate_from_result(r: Any, plant: str) -> Candidate:
+    """A :class:`Candidate` from a :class:`~ffotsmc_cli.run.setup.RunResult` of plant type ``plant``."""
+    return Candidate(
+        variant=r.variant,
+        status=r.status,
+        mae=r.mae,
+        revolute=list(r.revolute),
+        key=(plant, tuple(r.joint_names), r.planned_samples, r.h),
+        samples=r.samples,
+        planned=r.planned_samples,
+        reason=r.reason,
+    )
+
+
 def table_from_logs(paths: Sequence[str]) -> MaeTable:
-    """The MAE table of finished (or truncated) logs, one column each."""
+    """The MAE table of finished (or truncated) logs, one column each (see :func:`comparison_table`)."""
     from ffotsmc_cli.logs import read_log
 
-    results: dict[str, dict[str, float]] = {}
-    notes: list[str] = []
-    revolute = None
-    names = set()
-    for p in paths:
-        log = read_log(p)
-        col = log.variant
-        if col in results:
-            col = f"{log.variant} ({log.path.stem})"
-        e = log.data["e"]
-        ee_err = log.data["ee"] - log.data["ee_d"] if log.has_ee else None
-        if log.status != "completed":
-            notes.append(f"{col}: run {log.status}, {log.samples} samples ({log.path.name})")
-        mae = mae_deg_mm(e, log.revolute, log.joint_names, ee_err)
-        results[col] = mae_for_table(log.status, mae)
-        revolute = revolute or log.revolute
-        names.add((log.meta.get("name", "?"), log.samples))
-    if len(names) > 1:
-        notes.append(
-            "the logs are not of the same experiment/length: "
-            + ", ".join(f"{n} ({s} samples)" for n, s in sorted(names))
-        )
-    return build_table(results, revolute, notes)
+    return comparison_table([candidate_from_log(read_log(p)) for p in paths])

@@ -124,7 +124,7 @@ def compare(
     ),
 ) -> None:
     """MAE table (eq. (37)) of several variants on one config, or of finished logs."""
-    from ffotsmc_cli.analysis.mae import build_table, mae_for_table, render, table_from_logs
+    from ffotsmc_cli.analysis.mae import candidate_from_result, comparison_table, render, table_from_logs
     from ffotsmc_cli.config import ConfigError
     from ffotsmc_cli.logs import LogError
 
@@ -152,23 +152,20 @@ def compare(
             raise _fail(_with_path(path, exc)) from None
         except OSError as exc:
             raise _fail(f"cannot write logs: {exc}", EXIT_RUN_FAILED) from None
-        notes = [f"{r.variant}: {r.status} ({r.reason})" for r in results if r.status != "completed"]
+        notes = []
         skipped = [v for v in dict.fromkeys(names) if v not in {r.variant for r in results}]
         if skipped:
             notes.append("not run (interrupted): " + ", ".join(skipped))
-        notes.append("logs: " + str(Path(results[0].log_path).parent))
-        table = build_table(
-            {r.variant: mae_for_table(r.status, r.mae) for r in results},
-            results[0].revolute or None,
-            notes,
-        )
+        if results:
+            notes.append("logs: " + str(Path(results[0].log_path).parent))
+        table = comparison_table([candidate_from_result(r, exp.plant.type) for r in results], notes)
         log_paths = [r.log_path for r in results]
         if any(r.status == "diverged" for r in results):
             _emit(render(table, fmt), out)
             raise _fail("at least one variant diverged (see notes)", EXIT_RUN_FAILED)
         if skipped or any(r.status == "interrupted" for r in results):
             _emit(render(table, fmt), out)
-            typer.echo("interrupted: the table holds the partial runs", err=True)
+            typer.echo("interrupted: the table holds the runs that completed", err=True)
             raise typer.Exit(130)
     _emit(render(table, fmt), out)
     if plot is not None:
@@ -198,8 +195,7 @@ def validate(configs: list[str] = typer.Argument(..., help="Experiment files or 
     """Check experiment files; print one line per file, exit 2 if any is invalid."""
     from ffotsmc_cli.config import ConfigError, load_experiment
     from ffotsmc_cli.config.builtin import resolve_config
-    from ffotsmc_cli.plants.base import plant_class
-    from ffotsmc_cli.run.safety import check_reference
+    from ffotsmc_cli.run.safety import validate_reference
     from ffotsmc_cli.run.setup import make_controller, make_trajectory, planned_samples, sample_reference
 
     bad = 0
@@ -209,10 +205,9 @@ def validate(configs: list[str] = typer.Argument(..., help="Experiment files or 
             exp, _ = load_experiment(path)
             traj = make_trajectory(exp)
             make_controller(exp)
-            if plant_class(exp.plant.type).clock == "wall":  # the arm's limits, before it moves
-                h = exp.run.sample_time_s
-                ref = sample_reference(traj, planned_samples(exp, traj), h)
-                check_reference(exp.plant, ref[0], ref[1], h)
+            # Every sample against [limits], the plant's joint limits and a wall-clock arm's safety.
+            h = exp.run.sample_time_s
+            validate_reference(exp, *sample_reference(traj, planned_samples(exp, traj), h))
         except ConfigError as exc:
             typer.echo(f"error: {_with_path(path, exc)}", err=True)
             bad += 1

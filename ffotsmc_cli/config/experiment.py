@@ -28,6 +28,7 @@ from ffotsmc_cli.config.types import (
     ConfigError,
     check_len as _check_len,
     per_joint as per_joint,  # re-exported: build.py uses config.per_joint
+    FloatList,
     NonNegativeList,
     PositiveList,
     UnitIntervalList,
@@ -206,6 +207,39 @@ class ObserverConfig(_Model):
     g2: PositiveList | None = None
 
 
+#: Default of ``[limits] tracking_error_max`` (rad, or m for a prismatic joint): 0.5 rad
+#: (28.6 deg) is some ten times the largest error any shipped run reaches (SISO from
+#: 1.26 rad/s: 0.034 rad); a controller that is that far off is not tracking.
+DEFAULT_TRACKING_ERROR_MAX = 0.5
+
+
+class LimitsTable(_Model):
+    """[limits]: what a run must stay inside, per joint (rad, rad/s, rad/s^2; m for prismatic).
+
+    ``tracking_error_max`` ends a simulated run as "diverged" when |e| exceeds it;
+    the position limits (intersected with the plant's own joint limits) end it
+    when x leaves them, and with the velocity and acceleration limits they are
+    checked against every sample of the reference before the run (and by
+    ``validate``). Unset limits: only the plant's.
+    """
+
+    tracking_error_max: PositiveList = Field(default_factory=lambda: [DEFAULT_TRACKING_ERROR_MAX])
+    position_min: FloatList | None = None
+    position_max: FloatList | None = None
+    velocity_max: PositiveList | None = None
+    acceleration_max: PositiveList | None = None
+
+    @model_validator(mode="after")
+    def _order(self) -> LimitsTable:
+        lo, hi = self.position_min, self.position_max
+        if lo is not None and hi is not None:
+            m = max(len(lo), len(hi))
+            bad = [j + 1 for j in range(m) if not lo[j % len(lo)] < hi[j % len(hi)]]
+            if bad:
+                raise ValueError(f"limits.position_min must be below limits.position_max (joints {bad})")
+        return self
+
+
 class LogConfig(_Model):
     """[log]: where the MCAP file goes (relative paths: to the working directory)."""
 
@@ -223,6 +257,7 @@ class Experiment(_Model):
     trajectory: TrajectoryConfig = Field(default_factory=lambda: ConstantTrajectory(type="constant"))
     controller: ControllerConfig
     observer: ObserverConfig = Field(default_factory=ObserverConfig)
+    limits: LimitsTable = Field(default_factory=LimitsTable)
     log: LogConfig = Field(default_factory=LogConfig)
 
     @property
@@ -255,6 +290,7 @@ class Experiment(_Model):
             "controller": self.controller,
             "observer": self.observer,
             "trajectory": self.trajectory,
+            "limits": self.limits,
         }
         for sec_name, sec in sections.items():
             for fname, value in sec:

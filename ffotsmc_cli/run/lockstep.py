@@ -4,9 +4,11 @@ Each tick k (t = k h): measure (x, xdot), run the controller on the sampled
 reference, apply the torque (the plant advances one period and says what it
 applied), hand the applied torque back to the controller for the SPO, log the
 tick. A run ends when the samples are done ("completed"), on SIGINT or SIGTERM
-("interrupted"), when the state or torque stops being finite ("diverged"), or on
-an exception ("crashed", never ranked). The log is closed properly in every case,
-so it is valid up to the last tick.
+("interrupted"), when the state or torque stops being finite or the run stops
+tracking ("diverged": |e| above ``limits.tracking_error_max`` or x outside the
+position limits, ``run/safety.py``), or on an exception ("crashed", never
+ranked). The log is closed properly in every case, so it is valid up to the last
+tick.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import time
 import numpy as np
 
 from ffotsmc_cli.analysis.mae import mae_deg_mm
+from ffotsmc_cli.run.safety import run_limits
 from ffotsmc_cli.run.setup import RunResult, Session, StopFlag
 
 
@@ -66,6 +69,8 @@ def run_lockstep(session: Session, *, progress: bool | None = None) -> RunResult
     log, measure, apply, step, applied = session.log, plant.measure, plant.apply, ctrl.step, ctrl.applied
     end_effector = plant.end_effector
     isfinite = math.isfinite
+    limits = run_limits(session.exp, plant)
+    within = limits.within()
     try:
         # Overflow on the way to inf/NaN is detected below; numpy's warnings would
         # only clutter the one-line message the user gets.
@@ -85,6 +90,10 @@ def run_lockstep(session: Session, *, progress: bool | None = None) -> RunResult
                     log(k, x, xdot, d, d.tau, ee, h, compute)
                     status = "diverged"
                     reason = f"non-finite state or torque at sample {k} (t = {k * h:.3f} s)"
+                    break
+                if not within(x, d.e):  # [limits]: it no longer tracks
+                    log(k, x, xdot, d, d.tau, ee, h, compute)
+                    status, reason = "diverged", limits.violation(k, h, x, d.e)
                     break
                 try:
                     tau = apply(d.tau)

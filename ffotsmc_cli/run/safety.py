@@ -3,7 +3,12 @@
 * :func:`check_reference`: every sample of the reference inside ``[plant.safety]``,
   before the bus is even opened;
 * :func:`stop_sequence`: the orderly stop that ends every wall-clock run, whatever
-  ended it (see ``run/realtime.py``).
+  ended it (see ``run/realtime.py``);
+* :func:`run_limits` and :func:`check_reference_limits`: the ``[limits]`` table
+  merged with the plant's joint limits, and every sample of the reference (of any
+  trajectory kind) checked against them, at validate time and before a run;
+  :meth:`RunLimits.violation` is the tracking-bound check of a simulated run's
+  every tick (``run/lockstep.py``).
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ from __future__ import annotations
 import math
 import time
 from contextlib import suppress
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -49,6 +55,141 @@ def check_reference(
             f"{label}: {names[j]} moves at {ref_v[k, j]:.6g} rad/s at t = {k * h:.3f} s, not below "
             f"plant.safety.velocity_limit[{j}] = {vl[j]:g} rad/s; the run would stop there"
         )
+
+
+@dataclass
+class RunLimits:
+    """Per-joint bounds a run must keep (rad, rad/s, rad/s^2; m for a prismatic joint).
+
+    Position: the ``[limits]`` table's intersected with the plant's joint limits;
+    velocity and acceleration: the table's (inf where unset). ``source`` names
+    where each joint's position limits come from, for the messages.
+    """
+
+    names: list[str]
+    tracking_max: np.ndarray
+    position_min: np.ndarray
+    position_max: np.ndarray
+    velocity_max: np.ndarray
+    acceleration_max: np.ndarray
+    position_source: list[str]
+
+    def within(self) -> Callable[[np.ndarray, np.ndarray], bool]:
+        """A per-tick test ``ok(x, e)``: |e| within the tracking bound and x within the
+        position limits, as |x - mid| <= half-range. Four ufunc calls on preallocated
+        buffers (about half the cost of the plain comparisons; the loop pays it every
+        tick); :meth:`violation` says what is wrong when it is False."""
+        n = self.tracking_max.size
+        big = 1e300  # a one-sided limit as a finite range, so mid and half stay finite
+        lo, hi = np.maximum(self.position_min, -big), np.minimum(self.position_max, big)
+        mid = (lo + hi) / 2
+        bound = np.concatenate([self.tracking_max, (hi - lo) / 2])
+        buf, flag = np.empty(2 * n), np.empty(2 * n, dtype=bool)
+        be, bx = buf[:n], buf[n:]
+        absolute, subtract, less_equal, all_ = np.absolute, np.subtract, np.less_equal, np.logical_and.reduce
+
+        def ok(x: np.ndarray, e: np.ndarray) -> bool:
+            absolute(e, out=be)
+            subtract(x, mid, out=bx)
+            absolute(bx, out=bx)
+            less_equal(buf, bound, out=flag)
+            return bool(all_(flag))
+
+        return ok
+
+    def violation(self, k: int, h: float, x: np.ndarray, e: np.ndarray) -> str:
+        """Why tick k breaks the limits ("" when it does not): |e| above the tracking
+        bound or x outside the position limits."""
+        t = f"t = {k * h:.3f} s (sample {k})"
+        over = np.flatnonzero(~(np.abs(e) <= self.tracking_max))
+        if over.size:
+            j = int(over[0])
+            return (
+                f"{self.names[j]}: tracking error {e[j]:.6g} at {t} exceeds "
+                f"limits.tracking_error_max = {self.tracking_max[j]:g}"
+            )
+        out = np.flatnonzero(~((x >= self.position_min) & (x <= self.position_max)))
+        if not out.size:
+            return ""
+        j = int(out[0])
+        return (
+            f"{self.names[j]} at {x[j]:.6g} at {t} left its position limits "
+            f"[{self.position_min[j]:g}, {self.position_max[j]:g}] ({self.position_source[j]})"
+        )
+
+
+def run_limits(exp: C.Experiment, plant: Any = None) -> RunLimits:
+    """The ``[limits]`` table of ``exp`` merged with ``plant.joint_limits()`` (if a plant is given)."""
+    n, lim = exp.n_joints, exp.limits
+
+    def arr(v: list[float] | None, default: float) -> np.ndarray:
+        return np.array(C.per_joint(v, n, default=default), dtype=np.float64)
+
+    lo, hi = arr(lim.position_min, -math.inf), arr(lim.position_max, math.inf)
+    src = ["limits.position_min/max" if lim.position_min or lim.position_max else "none"] * n
+    names = list(getattr(plant, "joint_names", None) or [f"joint{j + 1}" for j in range(n)])
+    own = plant.joint_limits() if plant is not None else None
+    if own is not None:
+        plo, phi = (np.broadcast_to(np.asarray(a, dtype=np.float64), (n,)) for a in own)
+        for j in range(n):
+            if plo[j] > lo[j] or phi[j] < hi[j]:
+                src[j] = "the plant's joint limits" if src[j] == "none" else src[j] + " and the plant's"
+        lo, hi = np.maximum(lo, plo), np.minimum(hi, phi)
+    return RunLimits(
+        names=names,
+        tracking_max=arr(lim.tracking_error_max, math.inf),
+        position_min=lo,
+        position_max=hi,
+        velocity_max=arr(lim.velocity_max, math.inf),
+        acceleration_max=arr(lim.acceleration_max, math.inf),
+        position_source=src,
+    )
+
+
+def check_reference_limits(
+    limits: RunLimits, ref_x: np.ndarray, ref_v: np.ndarray, ref_a: np.ndarray, h: float
+) -> None:
+    """Every sample of the reference x_d, xdot_d, xddot_d inside ``limits``, or one
+    ConfigError line naming the joint, the first offending sample and the limit."""
+    names = limits.names
+    checks = (
+        ("position", ref_x, ~((ref_x >= limits.position_min) & (ref_x <= limits.position_max)), None),
+        ("velocity", ref_v, ~(np.abs(ref_v) <= limits.velocity_max), "limits.velocity_max"),
+        ("acceleration", ref_a, ~(np.abs(ref_a) <= limits.acceleration_max), "limits.acceleration_max"),
+    )
+    for what, ref, bad, key in checks:
+        if bad.any():
+            k, j = (int(i) for i in np.argwhere(bad)[0])
+            if key is None:
+                bound = (
+                    f"outside its position limits [{limits.position_min[j]:g}, {limits.position_max[j]:g}] "
+                    f"({limits.position_source[j]})"
+                )
+            else:
+                bound = f"beyond {key}[{j}] = {getattr(limits, what + '_max')[j]:g}"
+            raise C.ConfigError(
+                f"trajectory: {names[j]} {what} {ref[k, j]:.6g} at t = {k * h:.3f} s is {bound}"
+            )
+
+
+def validate_reference(exp: C.Experiment, ref_x: np.ndarray, ref_v: np.ndarray, ref_a: np.ndarray) -> None:
+    """What ``validate`` checks of the sampled reference: the checks :func:`prepare`
+    makes before a run. A lock-step plant is built (and closed) for its joint
+    limits; a wall-clock plant's bus is never opened (``[plant.safety]`` instead)."""
+    from ffotsmc_cli.plants.base import make_plant, plant_class
+
+    h = exp.run.sample_time_s
+    if plant_class(exp.plant.type).clock == "wall":
+        check_reference(exp.plant, ref_x, ref_v, h)
+        check_reference_limits(run_limits(exp), ref_x, ref_v, ref_a, h)
+        return
+    check_reference_limits(run_limits(exp), ref_x, ref_v, ref_a, h)
+    plant = make_plant(exp.plant, h)
+    try:
+        plant.connect()
+        check_reference_limits(run_limits(exp, plant), ref_x, ref_v, ref_a, h)
+    finally:
+        plant.close()
 
 
 @dataclass

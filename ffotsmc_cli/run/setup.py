@@ -345,7 +345,7 @@ def prepare(
     on any failure here it is closed again and nothing is left open. An existing
     log file is never replaced unless ``overwrite`` (FileExistsError, before the
     plant is built)."""
-    from ffotsmc_cli.run.safety import check_reference
+    from ffotsmc_cli.run.safety import check_reference, check_reference_limits, run_limits
 
     variant = canonical_variant(variant or exp.controller.variant)
     h = exp.run.sample_time_s
@@ -356,12 +356,14 @@ def prepare(
     ref_x, ref_v, ref_a = sample_reference(traj, planned, h)
     if cls.clock == "wall":  # the arm's limits, before its bus is even opened
         check_reference(exp.plant, ref_x, ref_v, h)
+    check_reference_limits(run_limits(exp), ref_x, ref_v, ref_a, h)  # [limits] (issue 9)
     path = Path(log_path) if log_path else default_log_path(exp)
     if not overwrite and (path.exists() or path.is_symlink()):
         raise FileExistsError(17, "log file exists (use --force to replace it)", str(path))
     plant = make_plant(exp.plant, h)
     try:
         plant.connect()
+        check_reference_limits(run_limits(exp, plant), ref_x, ref_v, ref_a, h)  # and the plant's
         ref_ee = plant.forward_kinematics(ref_x) if KINEMATICS in plant.capabilities else None
         meta = run_metadata(exp, variant, plant, planned, config_label)
         meta.update(extra_metadata or {})
