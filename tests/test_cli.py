@@ -199,7 +199,8 @@ def test_divergence_stops_with_exit_1_and_a_valid_log(tmp_path, fig3_text):
     proc = cli("run", str(cfg), "--log", str(out), "-q", cwd=tmp_path)
     assert proc.returncode == 1
     err = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    assert len(err) == 1 and "diverged" in err[0] and "non-finite" in err[0]
+    # The tracking bound ([limits], issue 9) ends it before it goes non-finite.
+    assert len(err) == 1 and "diverged" in err[0] and "tracking error" in err[0]
     assert "Warning" not in proc.stderr
     log = read_log(out)
     assert log.status == "diverged" and not log.truncated

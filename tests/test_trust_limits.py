@@ -137,6 +137,27 @@ def test_a_run_leaving_its_position_limits_ends_diverged(tmp_path):
     assert "joint1 at 0.01" in r.reason and "left its position limits [-0.01, 0.01]" in r.reason
 
 
+def test_a_non_finite_torque_still_ends_a_run_as_before(tmp_path):
+    # The tracking bound comes after the non-finite check, which keeps its own reason.
+    from ffotsmc_cli.run.setup import make_controller
+
+    exp, t = load_experiment(write_config(tmp_path, fig3()))
+    ctrl = make_controller(exp)
+    real_step, calls = ctrl.step, []
+
+    def step(*a):  # noqa: ANN002, ANN202 - the real step, whose torque turns NaN at sample 100
+        d = real_step(*a)
+        calls.append(1)
+        if len(calls) > 100:
+            d.tau[:] = math.nan
+        return d
+
+    ctrl.step = step
+    r = run_experiment(exp, t, log_path=tmp_path / "r.mcap", progress=False, controller=ctrl)
+    assert r.status == "diverged"
+    assert r.reason == "non-finite state or torque at sample 100 (t = 0.200 s)"
+
+
 def test_the_default_tracking_bound_leaves_the_shipped_runs_alone(tmp_path):
     exp, text = load_experiment(write_config(tmp_path, fig3(v0=1.2566)))
     assert exp.limits.tracking_error_max == [0.5]

@@ -122,6 +122,7 @@ def compare(
     plot: Path | None = typer.Option(
         None, "--plot", help="Also draw the tracking errors over time to this PNG (Fig. 6 style)."
     ),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress on stderr."),
 ) -> None:
     """MAE table (eq. (37)) of several variants on one config, or of finished logs."""
     from ffotsmc_cli.analysis.mae import candidate_from_result, comparison_table, render, table_from_logs
@@ -146,27 +147,31 @@ def compare(
 
         path, exp, text = _load(inputs[0])
         names = _variants_arg(variants)
+        show = False if quiet else None  # None: progress when stderr is a terminal
         try:
-            results = run_variants(exp, text, names, log_dir=log_dir, jobs=jobs, config_label=str(path))
+            done = run_variants(
+                exp, text, names, log_dir=log_dir, jobs=jobs, config_label=str(path), progress=show
+            )
         except ConfigError as exc:
             raise _fail(_with_path(path, exc)) from None
         except OSError as exc:
             raise _fail(f"cannot write logs: {exc}", EXIT_RUN_FAILED) from None
+        results, skipped = done.results, done.not_run
         notes = []
-        skipped = [v for v in dict.fromkeys(names) if v not in {r.variant for r in results}]
         if skipped:
             notes.append("not run (interrupted): " + ", ".join(skipped))
         if results:
             notes.append("logs: " + str(Path(results[0].log_path).parent))
         table = comparison_table([candidate_from_result(r, exp.plant.type) for r in results], notes)
         log_paths = [r.log_path for r in results]
-        if any(r.status == "diverged" for r in results):
+        if done.stopped_by:
             _emit(render(table, fmt), out)
-            raise _fail("at least one variant diverged (see notes)", EXIT_RUN_FAILED)
-        if skipped or any(r.status == "interrupted" for r in results):
+            typer.echo(f"interrupted ({done.stopped_by}): the table holds the runs that completed", err=True)
+            raise typer.Exit(143 if done.stopped_by == "SIGTERM" else 130)
+        failed = [r.variant for r in results if r.status in ("diverged", "crashed")]
+        if failed:
             _emit(render(table, fmt), out)
-            typer.echo("interrupted: the table holds the runs that completed", err=True)
-            raise typer.Exit(130)
+            raise _fail(f"{', '.join(failed)} did not complete (see notes)", EXIT_RUN_FAILED)
     _emit(render(table, fmt), out)
     if plot is not None:
         from ffotsmc_cli.analysis.plots import plot_comparison

@@ -33,6 +33,7 @@ def identify_command(
     ),
     fmt: str = typer.Option("toml", "--format", help="toml (table + snippet) | json"),
     out: Path | None = typer.Option(None, "--out", help="Also write the TOML snippet to this file."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress on stderr."),
 ) -> None:
     """Excite each joint, fit the diagonal Mo, Co of eq. (2) by least squares, print a TOML snippet."""
     import numpy as np
@@ -63,14 +64,15 @@ def identify_command(
             if len(vals) != n:
                 raise _fail(f"--pose-deg: expected {n} values (one per joint), got {len(vals)}")
             pose = [math.radians(v) for v in vals]
-        result = identify(
-            exp,
-            pose=None if pose is None else np.array(pose),
-            amplitude_rad=np.radians(amps if len(amps) > 1 else amps[0]),
-            duration_s=duration,
-            bandwidth_hz=bandwidth_hz,
-            delay_samples=delay,
-        )
+        with _progress(not quiet, f"identify: {duration:g} s of excitation on {n} joint{'s' * (n > 1)}"):
+            result = identify(
+                exp,
+                pose=None if pose is None else np.array(pose),
+                amplitude_rad=np.radians(amps if len(amps) > 1 else amps[0]),
+                duration_s=duration,
+                bandwidth_hz=bandwidth_hz,
+                delay_samples=delay,
+            )
     except ConfigError as exc:
         raise _fail(str(exc)) from None
     except FloatingPointError as exc:
@@ -111,6 +113,22 @@ def identify_command(
         except OSError as exc:
             raise _fail(f"--out: cannot write {out}: {exc}", 1) from None
         typer.echo(f"wrote {out}", err=True)
+
+
+def _progress(enabled: bool, what: str):  # noqa: ANN202 - a context manager
+    """A spinner with the elapsed time on stderr while identification runs (a terminal only)."""
+    import contextlib
+    import sys
+
+    if not (enabled and sys.stderr.isatty()):
+        return contextlib.nullcontext()
+    from rich.console import Console
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    columns = (SpinnerColumn(), TextColumn(what), TimeElapsedColumn())
+    bar = Progress(*columns, console=Console(stderr=True), transient=True)
+    bar.add_task(what, total=None)
+    return bar
 
 
 def register(app: typer.Typer) -> None:

@@ -1,9 +1,40 @@
-"""One config, several variants: the runs of a Table-2 comparison, in worker processes."""
+"""One config, several variants: the runs of a Table-2 comparison, in worker processes.
+
+Each run is a forked worker process of its own (at most ``jobs`` at once) that
+sends its :class:`RunResult` back through a pipe. Not ``ProcessPoolExecutor``:
+what a measurement tool needs of its workers is what that pool does not give
+(``tests/test_trust_compare_signals.py`` checks each, with real processes and
+signals):
+
+* a stop reaches every worker at once. SIGINT or SIGTERM to the parent alone is
+  passed on (SIGTERM) to the workers running; each closes its log as
+  "interrupted" within a tick, and no further run starts. A worker that has not
+  ended ``STOP_GRACE_S`` later is killed;
+* workers die with their parent, even when the parent is SIGKILLed: each asks the
+  kernel for SIGTERM when its parent dies (``prctl(PR_SET_PDEATHSIG)``, Linux),
+  and where that is not available a thread watches the parent's pid. They start
+  with the default signal handlers, not the parent's;
+* a worker that dies (killed, out of memory) is one "crashed" result with the
+  signal as its reason; the others' results stand (the pool's BrokenProcessPool
+  lost them all).
+
+Progress (runs done, which are running, elapsed time) goes to stderr through rich
+when it is a terminal.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import multiprocessing as mp
 import os
+import signal
+import sys
+import threading
 import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection, wait
 from pathlib import Path
 
 import ffotsmc_cli.config as C
@@ -12,10 +43,97 @@ from ffotsmc_cli.plants.base import plant_class
 from ffotsmc_cli.run import run_experiment
 from ffotsmc_cli.run.setup import RunResult, StopFlag, utc_stamp
 
+#: Seconds a worker has to close its log after the stop before it is killed.
+STOP_GRACE_S = 5.0
+_PR_SET_PDEATHSIG = 1
 
-def _run_one(args: tuple) -> RunResult:
-    exp, text, variant, path, label = args
-    return run_experiment(exp, text, variant=variant, log_path=path, progress=False, config_label=label)
+
+@dataclass
+class Comparison:
+    """The runs of a comparison and how it ended."""
+
+    results: list[RunResult] = field(default_factory=list)
+    #: "SIGINT" or "SIGTERM" when a signal stopped it, else None.
+    stopped_by: str | None = None
+    #: Variants never started (after a stop).
+    not_run: list[str] = field(default_factory=list)
+
+
+def _die_with_parent(parent: int) -> None:
+    """SIGTERM to this process when ``parent`` exits: the kernel's PR_SET_PDEATHSIG on
+    Linux, else (or as well, against the race with an early death) a watcher thread."""
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    if os.getppid() != parent:  # died before prctl took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def _worker(conn: Connection, parent: int, task: tuple) -> None:
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_DFL)  # not the parent's handlers
+    _die_with_parent(parent)
+    exp, text, variant, path, label = task
+    try:
+        res = run_experiment(exp, text, variant=variant, log_path=path, progress=False, config_label=label)
+        conn.send(("ok", res))
+    except BaseException as exc:  # noqa: BLE001 - reported to the parent as a failed run
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+    finally:
+        conn.close()
+
+
+def _failed(exp: C.Experiment, variant: str, path: Path, status: str, reason: str) -> RunResult:
+    return RunResult(
+        name=exp.name,
+        variant=variant,
+        log_path=str(path),
+        samples=0,
+        planned_samples=0,
+        h=exp.run.sample_time_s,
+        status=status,
+        reason=reason,
+        wall_s=0.0,
+        joint_names=[],
+    )
+
+
+class _Progress:
+    """Runs done / total on stderr (rich), with the variants running; nothing if disabled."""
+
+    def __init__(self, enabled: bool, total: int) -> None:
+        self._bar = None
+        if enabled:
+            from rich.console import Console
+            from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+            self._bar = Progress(
+                SpinnerColumn(),
+                TextColumn("compare"),
+                BarColumn(),
+                TextColumn("{task.completed}/{task.total} runs"),
+                TimeElapsedColumn(),
+                TextColumn("{task.description}"),
+                console=Console(stderr=True),
+                transient=True,
+            )
+            self._bar.start()
+            self._task = self._bar.add_task("", total=total)
+
+    def update(self, done: int, running: list[str]) -> None:
+        if self._bar is not None:
+            self._bar.update(self._task, completed=done, description=", ".join(running))
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.stop()
 
 
 def run_variants(
@@ -26,16 +144,15 @@ def run_variants(
     log_dir: str | Path | None = None,
     jobs: int | None = None,
     config_label: str = "",
-) -> list[RunResult]:
+    progress: bool | None = None,
+) -> Comparison:
     """Run the same experiment once per variant (everything else identical).
 
-    Runs go to parallel processes when more than one core is available; logs go to
-    ``<log_dir>/<name>-compare-<stamp>/<VARIANT>.mcap``. Ctrl-C (SIGINT, SIGTERM)
-    stops the runs in progress (each closes its log as "interrupted") and starts
-    no further one; the results returned are those of the runs that started.
+    Logs go to ``<log_dir>/<name>-compare-<stamp>/<VARIANT>.mcap``. Runs go to worker
+    processes (module docstring), one after the other for a wall-clock plant (one
+    arm: never two runs on its bus at once) or with ``jobs = 1``. ``progress``:
+    None = when stderr is a terminal.
     """
-    from concurrent.futures import ProcessPoolExecutor
-
     variants = list(dict.fromkeys(canonical_variant(v) for v in variants))  # no duplicates
     for v in variants:
         exp.controller.orders_for(v)  # "custom" without orders fails here, before forking
@@ -46,29 +163,99 @@ def run_variants(
         i += 1
     tasks = [(exp, config_text, v, folder / f"{v}.mcap", config_label) for v in variants]
     jobs = max(1, jobs or min(len(tasks), os.cpu_count() or 1))
-    if plant_class(exp.plant.type).clock == "wall":
-        jobs = 1  # one arm: its runs one after the other, never two on the bus at once
-    results: list[RunResult] = []
-    if jobs <= 1 or len(tasks) == 1:
-        for task in tasks:
-            results.append(_run_one(task))
-            if results[-1].status == "interrupted":
+    wall = plant_class(exp.plant.type).clock == "wall"
+    bar = _Progress(sys.stderr.isatty() if progress is None else progress, len(tasks))
+    try:
+        if wall or jobs <= 1 or len(tasks) == 1 or "fork" not in mp.get_all_start_methods():
+            return _serial(tasks, bar.update)
+        return _parallel(exp, tasks, jobs, bar.update)
+    finally:
+        bar.close()
+
+
+def _serial(tasks: list[tuple], update: Callable[[int, list[str]], None]) -> Comparison:
+    """In this process: each run's own stop flag ends it; none starts after a stop."""
+    out = Comparison()
+    with StopFlag() as stop:
+        for n, (exp, text, v, path, label) in enumerate(tasks):
+            if stop.requested:
+                out.stopped_by = stop.requested
+                out.not_run = [t[2] for t in tasks[n:]]
                 break
-        return results
-    # SIGINT from a terminal reaches the workers too, which close their logs; the
-    # parent only stops handing out the runs not yet started.
-    with StopFlag() as stop, ProcessPoolExecutor(max_workers=jobs) as pool:
-        futures = [pool.submit(_run_one, t) for t in tasks]
-        while not all(f.done() for f in futures):
-            if stop.requested or any(
-                f.done()
-                and not f.cancelled()
-                and f.exception() is None
-                and f.result().status == "interrupted"
-                for f in futures
-            ):
-                for f in futures:
-                    f.cancel()
+            update(n, [v])
+            res = run_experiment(exp, text, variant=v, log_path=path, progress=False, config_label=label)
+            out.results.append(res)
+            update(n + 1, [])
+            if res.status == "interrupted":
+                out.stopped_by = "SIGTERM" if res.reason.startswith("SIGTERM") else "SIGINT"
+                out.not_run = [t[2] for t in tasks[n + 1 :]]
                 break
-            time.sleep(0.05)
-        return [f.result() for f in futures if not f.cancelled()]
+    return out
+
+
+def _parallel(
+    exp: C.Experiment, tasks: list[tuple], jobs: int, update: Callable[[int, list[str]], None]
+) -> Comparison:
+    ctx = mp.get_context("fork")
+    parent = os.getpid()
+    out = Comparison()
+    by_variant: dict[str, RunResult] = {}
+    pending = list(tasks)
+    running: dict[Connection, tuple[mp.process.BaseProcess, tuple]] = {}
+    stop_sent_at: float | None = None
+
+    def finish(conn: Connection) -> None:
+        proc, task = running.pop(conn)
+        try:
+            kind, payload = conn.recv()
+        except (EOFError, OSError):
+            kind, payload = "died", None
+        conn.close()
+        proc.join(timeout=STOP_GRACE_S)
+        v, path = task[2], task[3]
+        if kind == "ok":
+            by_variant[v] = payload
+            if payload.status == "interrupted" and not stop.requested:
+                # A signal to the whole group (Ctrl-C in a terminal) reached this worker first.
+                stop.requested = "SIGTERM" if payload.reason.startswith("SIGTERM") else "SIGINT"
+        elif kind == "error":
+            by_variant[v] = _failed(exp, v, path, "crashed", payload)
+        else:
+            code = proc.exitcode
+            how = f"killed by {signal.Signals(-code).name}" if code and code < 0 else f"exit code {code}"
+            # Killed by the stop (before its run had a stop flag, or after the grace time).
+            status = "interrupted" if stop_sent_at is not None else "crashed"
+            by_variant[v] = _failed(exp, v, path, status, f"worker process died ({how})")
+
+    with StopFlag() as stop:
+        while pending or running:
+            if stop.requested and stop_sent_at is None:
+                out.stopped_by = stop.requested
+                out.not_run = [t[2] for t in pending]
+                pending.clear()
+                stop_sent_at = time.monotonic()
+                for proc, _ in running.values():
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(proc.pid, signal.SIGTERM)
+            while pending and len(running) < jobs and not stop.requested:
+                task = pending.pop(0)
+                recv, send = ctx.Pipe(duplex=False)
+                proc = ctx.Process(target=_worker, args=(send, parent, task), name=f"compare-{task[2]}")
+                proc.start()
+                send.close()
+                running[recv] = (proc, task)
+            update(len(by_variant), [t[2] for _, t in running.values()])
+            for conn in wait(list(running), timeout=0.1):
+                finish(conn)  # type: ignore[arg-type]
+            if stop_sent_at is not None and time.monotonic() - stop_sent_at > STOP_GRACE_S:
+                for proc, _ in running.values():
+                    proc.kill()
+    update(len(by_variant), [])
+    out.results = [by_variant[t[2]] for t in tasks if t[2] in by_variant]
+    # A worker that died never said what its plant is: the same as its siblings'.
+    model = next((r for r in out.results if r.joint_names), None)
+    for r in out.results:
+        if model is not None and not r.joint_names:
+            r.joint_names, r.revolute = model.joint_names, model.revolute
+            r.planned_samples = model.planned_samples
+    return out
