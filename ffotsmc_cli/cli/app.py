@@ -252,10 +252,10 @@ def _main(
 
 
 def _register_commands() -> None:
-    """Commands that live in modules of their own: identify, emulate, info and replay."""
-    from ffotsmc_cli.cli import emulate, identify, view
+    """Commands that live in modules of their own: identify, emulate, info, replay and export."""
+    from ffotsmc_cli.cli import emulate, export, identify, view
 
-    for module in (identify, emulate, view):
+    for module in (identify, emulate, view, export):
         module.register(app)
     for command in app.registered_commands:
         _plain_metavars(command.callback)
