@@ -130,12 +130,21 @@ def _num(v: float | None, fmt: str = ".4g") -> str:
     return "-" if v is None or not math.isfinite(v) else format(v, fmt)
 
 
+def printable(text: str) -> str:
+    """``text`` with every non-printable character (terminal escapes, other C0/C1
+    controls, bidi overrides) written as its Python escape: a crafted log's metadata
+    must not drive the terminal it is printed on."""
+    if text.isprintable():
+        return text
+    return "".join(ch if ch.isprintable() else repr(ch)[1:-1] for ch in text)
+
+
 def render_info(s: dict[str, Any]) -> str:
-    """The summary as aligned text lines."""
+    """The summary as aligned text lines (metadata escaped by :func:`printable`)."""
     lines: list[str] = []
 
     def row(key: str, value: str) -> None:
-        lines.append(f"{key:<13}{value}")
+        lines.append(f"{printable(key):<13}{printable(value)}")
 
     row("file", s["file"])
     row("run", f"{s['run']} ({s['variant']}, plant {s['plant']})")

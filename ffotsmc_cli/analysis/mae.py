@@ -35,6 +35,17 @@ def mae_deg_mm(
     """
     out: dict[str, float] = {}
     n = errors.shape[1] if errors.ndim == 2 else 0
+    with np.errstate(all="ignore"):  # inf or NaN errors give an inf or NaN row ("failed")
+        return _mae_rows(out, n, errors, revolute, ee_errors)
+
+
+def _mae_rows(
+    out: dict[str, float],
+    n: int,
+    errors: NDArray[np.float64],
+    revolute: Sequence[bool],
+    ee_errors: NDArray[np.float64] | None,
+) -> dict[str, float]:
     for j in range(n):
         scale = math.degrees(1.0) if revolute[j] else 1000.0
         col = errors[:, j]
@@ -292,22 +303,25 @@ def _describe(key: tuple) -> str:
 def candidate_from_log(log: Any) -> Candidate:
     """A :class:`Candidate` from a :class:`~ffotsmc_cli.logs.RunLog`."""
     e = log.data["e"]
-    ee_err = log.data["ee"] - log.data["ee_d"] if log.has_ee else None
+    with np.errstate(all="ignore"):  # inf - inf in a diverged log: NaN, shown as "failed"
+        ee_err = log.data["ee"] - log.data["ee_d"] if log.has_ee else None
     try:
         planned = int(log.meta.get("planned_samples", log.samples))
     except ValueError:
         planned = -1
+    from ffotsmc_cli.analysis.info import printable
+
     return Candidate(
-        variant=log.variant,
-        status=log.status,
+        variant=printable(log.variant),  # the log's metadata: printed in the table
+        status=printable(log.status),
         mae=mae_deg_mm(e, log.revolute, log.joint_names, ee_err),
         revolute=list(log.revolute),
         key=(log.meta.get("plant", "?"), tuple(log.joint_names), planned, log.sample_time_s),
         samples=log.samples,
         planned=planned,
         path=str(log.path),
-        problems=tuple(log.problems),
-        reason=(log.end or {}).get("reason", ""),
+        problems=tuple(printable(p) for p in log.problems),
+        reason=printable((log.end or {}).get("reason", "")),
     )
 
 

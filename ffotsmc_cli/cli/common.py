@@ -2,9 +2,16 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import typer
+
+# numpy's floating-point RuntimeWarnings (overflow, invalid value, divide by zero) on
+# a diverged or crafted log's inf and NaN: the commands show such values as "failed"
+# or "-", and a warning with a source line on stderr would break the one-line promise.
+for _msg in (r"(overflow|invalid value|divide by zero|underflow) encountered", r"Mean of empty slice"):
+    warnings.filterwarnings("ignore", message=_msg, category=RuntimeWarning)
 
 #: A run that started but failed (diverged, safety stop, cannot write its log).
 EXIT_RUN_FAILED = 1

@@ -56,6 +56,11 @@ def identify_command(
     try:
         exp, _ = load_experiment(path)
         n = exp.n_joints
+        from ffotsmc_cli.run.setup import MAX_SAMPLES
+
+        h = exp.run.sample_time_s
+        if duration / h > MAX_SAMPLES:
+            raise _fail(f"--duration: {duration:g} s is more than {MAX_SAMPLES:.0e} samples at h = {h:g} s")
         if len(amps) not in (1, n):
             raise _fail(f"--amplitude-deg: expected 1 or {n} values, got {len(amps)}")
         pose = None

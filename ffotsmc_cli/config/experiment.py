@@ -7,12 +7,14 @@ length n_joints; a single number (or a one-element list) broadcasts to every joi
 
 from __future__ import annotations
 
+import difflib
 import math
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
 from pydantic import (
+    BaseModel,
     BeforeValidator,
     ConfigDict,
     Discriminator,
@@ -25,6 +27,7 @@ from pydantic import (
 )
 
 from ffotsmc_cli.config.types import (
+    MAX_CONFIG_BYTES,
     ConfigError,
     check_len as _check_len,
     per_joint as per_joint,  # re-exported: build.py uses config.per_joint
@@ -33,6 +36,7 @@ from ffotsmc_cli.config.types import (
     PositiveList,
     UnitIntervalList,
     _Model,
+    read_regular_text,
 )
 from ffotsmc_cli.control.controller import CUSTOM, VARIANTS, Orders, canonical_variant
 
@@ -163,7 +167,9 @@ class OrdersConfig(_Model):
 class ControllerConfig(_Model):
     """[controller]: the law (18), (27), (14) and its per-joint gains."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, populate_by_name=True)
+    model_config = ConfigDict(
+        extra="forbid", allow_inf_nan=False, frozen=True, populate_by_name=True, strict=True
+    )
 
     variant: str = "FFOTSMCSPO"
     lambda1: PositiveList
@@ -360,11 +366,62 @@ def _format_error(err: dict[str, Any], data: Any = None) -> str:
     return f"{loc}: {msg} (given: {given!r})"
 
 
+def _models_in(annotation: Any) -> set[type[BaseModel]]:
+    """The pydantic models an annotation holds (through Optional, list, dict, Annotated, unions)."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return {annotation}
+    out: set[type[BaseModel]] = set()
+    for arg in get_args(annotation):
+        out |= _models_in(arg)
+    return out
+
+
+def _known_keys(loc: tuple) -> list[str]:
+    """The keys (field names and aliases) of the table at ``loc[:-1]``, walking the models
+    from :class:`Experiment`; a part that is no field (a union tag, a dict key, a list
+    index) keeps the models it was found in."""
+    models: set[type[BaseModel]] = {Experiment}
+    for part in loc[:-1]:
+        nxt: set[type[BaseModel]] = set()
+        for m in models:
+            f = m.model_fields.get(part) if isinstance(part, str) else None
+            nxt |= _models_in(f.annotation) if f is not None else {m}
+        models = nxt
+    return sorted({k for m in models for n, f in m.model_fields.items() for k in (n, f.alias) if k})
+
+
+def _misspelt(errors: list[dict[str, Any]]) -> tuple[list[tuple[dict[str, Any], str]], set[tuple]]:
+    """Unknown keys close to a key of their table ("did you mean"), and the "missing"
+    errors they explain (the key the user meant to give)."""
+    missing = {tuple(e["loc"]) for e in errors if e["type"] == "missing"}
+    found, explained = [], set()
+    for e in errors:
+        if e["type"] != "extra_forbidden" or not isinstance(e["loc"][-1], str):
+            continue
+        loc = tuple(e["loc"])
+        siblings = [m[-1] for m in missing if m[:-1] == loc[:-1] and isinstance(m[-1], str)]
+        match = difflib.get_close_matches(loc[-1], siblings, n=1) or difflib.get_close_matches(
+            loc[-1], _known_keys(loc), n=1
+        )
+        if match:
+            found.append((e, match[0]))
+            explained.add((*loc[:-1], match[0]))
+    return found, explained
+
+
 def format_validation_error(exc: ValidationError, data: Any = None) -> str:
+    """The first error as one line (a misspelt key first, with the key it resembles), and
+    how many more there are."""
     errors = exc.errors()
-    first = _format_error(errors[0], data)
-    if len(errors) > 1:
-        first += f" [and {len(errors) - 1} more error(s)]"
+    misspelt, explained = _misspelt(errors)
+    if misspelt:
+        err, match = misspelt[0]
+        first = f"{_user_loc(err['loc'], data)}: unknown key, did you mean {match}?"
+        rest = [e for e in errors if e is not err and tuple(e["loc"]) not in explained]
+    else:
+        first, rest = _format_error(errors[0], data), errors[1:]
+    if rest:
+        first += f" [and {len(rest)} more error(s)]"
     return first
 
 
@@ -385,17 +442,14 @@ def load_experiment(path: str | Path) -> tuple[Experiment, str]:
     Raises :class:`ConfigError` with a one-line message for any problem.
     """
     p = Path(path)
-    if not p.exists():
-        raise ConfigError(f"{p}: config file not found")
-    if p.is_dir():
-        raise ConfigError(f"{p}: is a directory, not a config file")
-    try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{p}: cannot read config: {exc}") from None
+    text = read_regular_text(p, "config", MAX_CONFIG_BYTES)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{p}: not valid TOML: tables or arrays nested too deep") from None
+    except ValueError as exc:  # e.g. an integer beyond Python's 4300-digit limit
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
     exp = parse_experiment(data, str(p), p.resolve().parent)
     return exp, text

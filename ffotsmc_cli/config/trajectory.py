@@ -12,7 +12,14 @@ from typing import Annotated, Literal
 
 from pydantic import Field, ValidationInfo, field_validator, model_validator
 
-from ffotsmc_cli.config.types import FloatList, PositiveList, _Model, existing_file
+from ffotsmc_cli.config.types import (
+    MAX_CONFIG_BYTES,
+    MAX_CSV_BYTES,
+    FloatList,
+    PositiveList,
+    _Model,
+    existing_file,
+)
 
 
 class LimitsConfig(_Model):
@@ -48,7 +55,7 @@ class WaypointTrajectoryConfig(_Model):
     @field_validator("file")
     @classmethod
     def _file(cls, v: str, info: ValidationInfo) -> str:
-        return existing_file(v, info, "trajectory file")
+        return existing_file(v, info, "trajectory file", MAX_CONFIG_BYTES)
 
 
 class CsvTrajectoryConfig(_Model):
@@ -67,7 +74,7 @@ class CsvTrajectoryConfig(_Model):
     @field_validator("file")
     @classmethod
     def _file(cls, v: str, info: ValidationInfo) -> str:
-        return existing_file(v, info, "trajectory file")
+        return existing_file(v, info, "trajectory file", MAX_CSV_BYTES)
 
 
 class Waypoint(_Model):

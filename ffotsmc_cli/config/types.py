@@ -12,16 +12,64 @@ class ConfigError(ValueError):
     """A config that cannot be used; the message is one line for the user."""
 
 
+#: Largest experiment or waypoint file read (the shipped ones are a few KiB).
+MAX_CONFIG_BYTES = 1024 * 1024
+#: Largest CSV trajectory read: 7 joints x 3 signals x 18 digits is ~400 bytes a
+#: row, so 256 MiB holds some 600,000 samples, 20 minutes at 2 ms.
+MAX_CSV_BYTES = 256 * 1024 * 1024
+
+
+def read_regular_text(path: Path, what: str, limit: int) -> str:
+    """The text of a regular file of at most ``limit`` bytes, or one ConfigError line.
+
+    A FIFO, device (``/dev/zero``) or socket is refused before it is opened for
+    reading (``O_NONBLOCK`` guards the race with a swap for a FIFO), so nothing
+    waits or reads without end.
+    """
+    import os
+    import stat
+
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: {what} file not found") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read {what}: {exc.strerror or exc}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise ConfigError(f"{path}: is a directory, not a {what} file")
+    if not stat.S_ISREG(st.st_mode):
+        raise ConfigError(f"{path}: not a regular file (a device, FIFO or socket), not a {what} file")
+    if st.st_size > limit:
+        raise ConfigError(f"{path}: {what} file of {st.st_size} bytes; at most {limit} bytes are read")
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+        with open(fd, "rb") as fh:
+            if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
+                raise ConfigError(f"{path}: not a regular file (a device, FIFO or socket), not a {what} file")
+            raw = fh.read(limit + 1)
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read {what}: {exc.strerror or exc}") from None
+    if len(raw) > limit:
+        raise ConfigError(f"{path}: {what} file grew beyond {limit} bytes while being read")
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"{path}: cannot read {what}: not UTF-8 text ({exc.reason} at byte {exc.start})"
+        ) from None
+
+
 def _listify(v: Any) -> Any:
-    if isinstance(v, bool):
-        return v  # let pydantic reject it as a number
     if isinstance(v, (int, float)):
-        return [v]
+        return [v]  # a bool too: the strict element type then rejects it as "not a number"
     return v
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    """Unknown keys are errors; no NaN or inf; strict types (``true`` is not a number,
+    ``"yes"`` not a boolean, ``"1.5"`` not a float; an integer is a float)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, strict=True)
 
 
 # A per-joint list; a scalar broadcasts. Element constraints via the inner type.
@@ -42,11 +90,16 @@ def resolve_path(value: str, info: ValidationInfo) -> str:
     return str(p if p.is_absolute() else (Path(base) / p).resolve())
 
 
-def existing_file(value: str, info: ValidationInfo, what: str) -> str:
-    """A config path resolved like :func:`resolve_path` that must name a file."""
+def existing_file(value: str, info: ValidationInfo, what: str, max_bytes: int | None = None) -> str:
+    """A config path resolved like :func:`resolve_path` that must name a regular file
+    (of at most ``max_bytes``, if given)."""
     path = resolve_path(value, info)
-    if not Path(path).is_file():
+    if not Path(path).exists():
         raise ValueError(f"{what} not found: {path}")
+    if not Path(path).is_file():
+        raise ValueError(f"{what} {path} is not a regular file (a directory, device, FIFO or socket)")
+    if max_bytes is not None and Path(path).stat().st_size > max_bytes:
+        raise ValueError(f"{what} {path} has {Path(path).stat().st_size} bytes; at most {max_bytes} are read")
     return path
 
 

@@ -102,8 +102,18 @@ def duration_s(exp: C.Experiment, trajectory: Trajectory) -> float:
     return 5.0
 
 
+#: Most samples a run may plan (its reference is sampled up front): 1e7, 5.6 h at 2 ms.
+MAX_SAMPLES = 10_000_000
+
+
 def planned_samples(exp: C.Experiment, trajectory: Trajectory) -> int:
-    return round(duration_s(exp, trajectory) / exp.run.sample_time_s)
+    """Samples of the run; more than :data:`MAX_SAMPLES` is a ConfigError (before any is sampled)."""
+    d, h = duration_s(exp, trajectory), exp.run.sample_time_s
+    if not d / h <= MAX_SAMPLES:
+        raise C.ConfigError(
+            f"run: {d:g} s at sample_time_s = {h:g} s is {d / h:.4g} samples; at most {MAX_SAMPLES:.0e}"
+        )
+    return round(d / h)
 
 
 def sample_reference(traj: Trajectory, samples: int, h: float) -> tuple[NDArray, NDArray, NDArray]:
