@@ -50,13 +50,13 @@ def wait_until(cond, guard_s: float = 60.0) -> None:  # noqa: ANN001
         time.sleep(0.02)
 
 
-def start_compare(tmp_path: Path, duration_s: float, *extra: str) -> subprocess.Popen:
+def start_compare(tmp_path: Path, duration_s: float, *extra: str, group: bool = False) -> subprocess.Popen:
     text = PAPER_FIG3.read_text().replace("duration_s = 5.0", f"duration_s = {duration_s}")
     cfg = write_config(tmp_path, text)
     return subprocess.Popen(
         [sys.executable, "-m", "ffotsmc_cli.cli", "compare", str(cfg), "--variants", "all", "-j", "2",
          "--format", "json", "--log-dir", str(tmp_path / "logs"), *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=group,
     )  # fmt: skip
 
 
@@ -85,6 +85,21 @@ def test_a_signal_to_the_parent_alone_stops_every_worker_and_starts_no_run(tmp_p
         assert log.status == "interrupted" and log.end["reason"].startswith("SIGTERM")
     notes = json.loads(stdout)["notes"]
     assert "not run (interrupted): TSMCSPO, FOSMCSPO, SMCSPO" in notes
+
+
+def test_ctrl_c_in_a_terminal_reaches_the_whole_group_and_ends_the_same_way(tmp_path):
+    proc = start_compare(tmp_path, 600.0, group=True)  # its own process group, as a shell job
+    try:
+        workers = two_runs_started(proc, tmp_path)
+        os.killpg(proc.pid, signal.SIGINT)  # what the terminal sends on Ctrl-C
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr and not any(alive(w) for w in workers)
+    logs = sorted(tmp_path.glob("logs/*/*.mcap"))
+    assert len(logs) == 2 and all(read_log(p).status == "interrupted" for p in logs)
+    assert "not run (interrupted): TSMCSPO, FOSMCSPO, SMCSPO" in json.loads(stdout)["notes"]
 
 
 def test_workers_die_with_a_sigkilled_parent(tmp_path):

@@ -77,17 +77,22 @@ def _die_with_parent(parent: int) -> None:
 
 
 def _worker(conn: Connection, parent: int, task: tuple) -> None:
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, signal.SIG_DFL)  # not the parent's handlers
+    # Python's own handlers, not the parent's: SIGINT raises KeyboardInterrupt, SIGTERM
+    # ends the process; while a run is in its loop, the run's StopFlag takes both.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     _die_with_parent(parent)
     exp, text, variant, path, label = task
     try:
-        res = run_experiment(exp, text, variant=variant, log_path=path, progress=False, config_label=label)
-        conn.send(("ok", res))
+        msg: tuple = (
+            "ok",
+            run_experiment(exp, text, variant=variant, log_path=path, progress=False, config_label=label),
+        )
     except BaseException as exc:  # noqa: BLE001 - reported to the parent as a failed run
-        conn.send(("error", f"{type(exc).__name__}: {exc}"))
-    finally:
-        conn.close()
+        msg = ("error", f"{type(exc).__name__}: {exc}")
+    with contextlib.suppress(OSError, EOFError):  # the parent may be gone (then so is the pipe)
+        conn.send(msg)
+    conn.close()
 
 
 def _failed(exp: C.Experiment, variant: str, path: Path, status: str, reason: str) -> RunResult:
@@ -219,12 +224,16 @@ def _parallel(
                 # A signal to the whole group (Ctrl-C in a terminal) reached this worker first.
                 stop.requested = "SIGTERM" if payload.reason.startswith("SIGTERM") else "SIGINT"
         elif kind == "error":
-            by_variant[v] = _failed(exp, v, path, "crashed", payload)
+            # KeyboardInterrupt before the run's loop began: a stop, not a failure.
+            status = (
+                "interrupted" if stop.requested and payload.startswith("KeyboardInterrupt") else "crashed"
+            )
+            by_variant[v] = _failed(exp, v, path, status, payload)
         else:
             code = proc.exitcode
             how = f"killed by {signal.Signals(-code).name}" if code and code < 0 else f"exit code {code}"
             # Killed by the stop (before its run had a stop flag, or after the grace time).
-            status = "interrupted" if stop_sent_at is not None else "crashed"
+            status = "interrupted" if stop.requested else "crashed"
             by_variant[v] = _failed(exp, v, path, status, f"worker process died ({how})")
 
     with StopFlag() as stop:
