@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 from conftest import PAPER_FIG3, write_config
-from ffotsmc_cli.logs import read_log
+from ffotsmc_cli.logs import LogError, read_log
 
 pytestmark = pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
 
@@ -60,9 +60,19 @@ def start_compare(tmp_path: Path, duration_s: float, *extra: str, group: bool = 
     )  # fmt: skip
 
 
+def _ticking(path: Path) -> bool:
+    try:
+        return read_log(path).samples > 0  # a chunk written: the run's loop is under way
+    except LogError:
+        return False
+
+
 def two_runs_started(proc: subprocess.Popen, tmp_path: Path) -> list[int]:
-    wait_until(lambda: len(children(proc.pid)) == 2 and len(list(tmp_path.glob("logs/*/*.mcap"))) == 2)
-    time.sleep(0.3)  # both loops under way
+    def started() -> bool:
+        logs = list(tmp_path.glob("logs/*/*.mcap"))
+        return len(children(proc.pid)) == 2 and len(logs) == 2 and all(map(_ticking, logs))
+
+    wait_until(started)
     return children(proc.pid)
 
 

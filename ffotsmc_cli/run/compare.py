@@ -6,14 +6,18 @@ what a measurement tool needs of its workers is what that pool does not give
 (``tests/test_trust_compare_signals.py`` checks each, with real processes and
 signals):
 
-* a stop reaches every worker at once. SIGINT or SIGTERM to the parent alone is
-  passed on (SIGTERM) to the workers running; each closes its log as
-  "interrupted" within a tick, and no further run starts. A worker that has not
-  ended ``STOP_GRACE_S`` later is killed;
+* a stop reaches every worker. SIGINT or SIGTERM to the parent is passed on
+  (SIGTERM) to the workers still running ``GROUP_GRACE_S`` later -- a signal to
+  the whole process group (Ctrl-C in a terminal) has reached them already, and a
+  second one while a worker closes its log would cut the log short. Each closes
+  its log as "interrupted" within a tick, and no further run starts. A worker that
+  has not ended ``STOP_GRACE_S`` after that is killed;
 * workers die with their parent, even when the parent is SIGKILLed: each asks the
   kernel for SIGTERM when its parent dies (``prctl(PR_SET_PDEATHSIG)``, Linux),
-  and where that is not available a thread watches the parent's pid. They start
-  with the default signal handlers, not the parent's;
+  and where that is not available a thread watches the parent's pid. They do not
+  keep the parent's handlers: before and after its run's loop, SIGINT or SIGTERM
+  raises KeyboardInterrupt once (a run that has started ends "interrupted", with
+  its log closed), and the result is sent with both signals ignored;
 * a worker that dies (killed, out of memory) is one "crashed" result with the
   signal as its reason; the others' results stand (the pool's BrokenProcessPool
   lost them all).
@@ -43,7 +47,9 @@ from ffotsmc_cli.plants.base import plant_class
 from ffotsmc_cli.run import run_experiment
 from ffotsmc_cli.run.setup import RunResult, StopFlag, utc_stamp
 
-#: Seconds a worker has to close its log after the stop before it is killed.
+#: Seconds the parent waits, after a stop, for workers that had the signal too.
+GROUP_GRACE_S = 0.5
+#: Seconds a worker has to close its log after the stop reached it before it is killed.
 STOP_GRACE_S = 5.0
 _PR_SET_PDEATHSIG = 1
 
@@ -61,26 +67,37 @@ class Comparison:
 
 def _die_with_parent(parent: int) -> None:
     """SIGTERM to this process when ``parent`` exits: the kernel's PR_SET_PDEATHSIG on
-    Linux, else (or as well, against the race with an early death) a watcher thread."""
+    Linux, else a thread that watches the parent's pid (one of the two, never both:
+    a second SIGTERM while the run closes its log would cut the log short)."""
+    armed = False
     with contextlib.suppress(OSError, AttributeError):
         libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+        armed = libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0) == 0
+    if os.getppid() != parent:  # died before prctl took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+        return
+    if armed:
+        return
 
     def watch() -> None:
         while os.getppid() == parent:
             time.sleep(0.5)
         os.kill(os.getpid(), signal.SIGTERM)
 
-    if os.getppid() != parent:  # died before prctl took effect
-        os.kill(os.getpid(), signal.SIGTERM)
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
+def _interrupt_once(signum: int, frame: object) -> None:
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
 def _worker(conn: Connection, parent: int, task: tuple) -> None:
-    # Python's own handlers, not the parent's: SIGINT raises KeyboardInterrupt, SIGTERM
-    # ends the process; while a run is in its loop, the run's StopFlag takes both.
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    # Not the parent's handlers (module docstring); the run's StopFlag replaces these
+    # while its loop runs.
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _interrupt_once)
     _die_with_parent(parent)
     exp, text, variant, path, label = task
     try:
@@ -90,6 +107,8 @@ def _worker(conn: Connection, parent: int, task: tuple) -> None:
         )
     except BaseException as exc:  # noqa: BLE001 - reported to the parent as a failed run
         msg = ("error", f"{type(exc).__name__}: {exc}")
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)  # the run is over: nothing left to stop
     with contextlib.suppress(OSError, EOFError):  # the parent may be gone (then so is the pipe)
         conn.send(msg)
     conn.close()
@@ -207,7 +226,8 @@ def _parallel(
     by_variant: dict[str, RunResult] = {}
     pending = list(tasks)
     running: dict[Connection, tuple[mp.process.BaseProcess, tuple]] = {}
-    stop_sent_at: float | None = None
+    stop_seen_at: float | None = None  # when the parent saw the stop
+    stop_sent_at: float | None = None  # when it passed the stop on
 
     def finish(conn: Connection) -> None:
         proc, task = running.pop(conn)
@@ -238,11 +258,14 @@ def _parallel(
 
     with StopFlag() as stop:
         while pending or running:
-            if stop.requested and stop_sent_at is None:
+            now = time.monotonic()
+            if stop.requested and stop_seen_at is None:
                 out.stopped_by = stop.requested
                 out.not_run = [t[2] for t in pending]
                 pending.clear()
-                stop_sent_at = time.monotonic()
+                stop_seen_at = now
+            if stop_seen_at is not None and stop_sent_at is None and now - stop_seen_at >= GROUP_GRACE_S:
+                stop_sent_at = now
                 for proc, _ in running.values():
                     with contextlib.suppress(ProcessLookupError):
                         os.kill(proc.pid, signal.SIGTERM)
