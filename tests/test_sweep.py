@@ -314,10 +314,10 @@ def test_a_signal_stops_the_sweep_keeps_its_rows_and_leaves_no_worker(
     workers = _children(proc.pid)
     t0 = time.monotonic()
     proc.send_signal(sig)
-    _, stderr = proc.communicate(timeout=60)
-    assert proc.returncode == rc, stderr
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == rc, (stdout, stderr)
     assert time.monotonic() - t0 < 20
-    assert "continue with --resume" in stderr
+    assert "continue with --resume" in stderr, (stdout, stderr)
     kept = rows(out)
     assert 2 <= len(kept) < 12 and all(r["status"] == "completed" for r in kept)
     assert not [w for w in workers if Path(f"/proc/{w}").exists()]

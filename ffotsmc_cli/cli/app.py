@@ -196,9 +196,10 @@ def compare(
     view_rate: float = _view.LIVE_RATE,
     grpc_port: int = _view.LIVE_GRPC_PORT,
     web_port: int = _view.LIVE_WEB_PORT,
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress on stderr."),
 ) -> None:
     """MAE table (eq. (37)) of several variants on one config, or of finished logs."""
-    from ffotsmc_cli.analysis.mae import build_table, mae_for_table, render, table_from_logs
+    from ffotsmc_cli.analysis.mae import candidate_from_result, comparison_table, render, table_from_logs
     from ffotsmc_cli.config import ConfigError
     from ffotsmc_cli.logs import LogError
 
@@ -225,32 +226,38 @@ def compare(
         path, exp, text = _load(inputs[0], sets)
         names = _variants_arg(variants)
         live = _view.live_setup(spawn, connect, serve, save, view_rate, grpc_port, web_port)
+        show = False if quiet else None  # None: progress when stderr is a terminal
         try:
-            results = live.call(
-                run_variants, exp, text, names, log_dir=log_dir, jobs=jobs, config_label=str(path)
+            done = live.call(
+                run_variants,
+                exp,
+                text,
+                names,
+                log_dir=log_dir,
+                jobs=jobs,
+                config_label=str(path),
+                progress=show,
             )
         except ConfigError as exc:
             raise _fail(_with_path(path, exc)) from None
         except OSError as exc:
             raise _fail(f"cannot write logs: {exc}", EXIT_RUN_FAILED) from None
-        notes = [f"{r.variant}: {r.status} ({r.reason})" for r in results if r.status != "completed"]
-        skipped = [v for v in dict.fromkeys(names) if v not in {r.variant for r in results}]
+        results, skipped = done.results, done.not_run
+        notes = []
         if skipped:
             notes.append("not run (interrupted): " + ", ".join(skipped))
-        notes.append("logs: " + str(Path(results[0].log_path).parent))
-        table = build_table(
-            {r.variant: mae_for_table(r.status, r.mae) for r in results},
-            results[0].revolute or None,
-            notes,
-        )
+        if results:
+            notes.append("logs: " + str(Path(results[0].log_path).parent))
+        table = comparison_table([candidate_from_result(r, exp.plant.type) for r in results], notes)
         log_paths = [r.log_path for r in results]
-        if any(r.status == "diverged" for r in results):
+        if done.stopped_by:
             _emit(render(table, fmt), out)
-            raise _fail("at least one variant diverged (see notes)", EXIT_RUN_FAILED)
-        if skipped or any(r.status == "interrupted" for r in results):
+            typer.echo(f"interrupted ({done.stopped_by}): the table holds the runs that completed", err=True)
+            raise typer.Exit(143 if done.stopped_by == "SIGTERM" else 130)
+        failed = [r.variant for r in results if r.status in ("diverged", "crashed")]
+        if failed:
             _emit(render(table, fmt), out)
-            typer.echo("interrupted: the table holds the partial runs", err=True)
-            raise typer.Exit(130)
+            raise _fail(f"{', '.join(failed)} did not complete (see notes)", EXIT_RUN_FAILED)
     _emit(render(table, fmt), out)
     if plot is not None:
         from ffotsmc_cli.analysis.plots import plot_comparison
@@ -285,13 +292,12 @@ def validate(
     from ffotsmc_cli.config import ConfigError, load_experiment
     from ffotsmc_cli.config.builtin import resolve_config
     from ffotsmc_cli.config.overrides import parse_overrides
+    from ffotsmc_cli.run.safety import validate_reference
 
     try:
         overrides = parse_overrides(sets)
     except ConfigError as exc:
         raise _fail(str(exc)) from None
-    from ffotsmc_cli.plants.base import plant_class
-    from ffotsmc_cli.run.safety import check_reference
     from ffotsmc_cli.run.setup import make_controller, make_trajectory, planned_samples, sample_reference
 
     bad = 0
@@ -301,10 +307,9 @@ def validate(
             exp, _ = load_experiment(path, overrides)
             traj = make_trajectory(exp)
             make_controller(exp)
-            if plant_class(exp.plant.type).clock == "wall":  # the arm's limits, before it moves
-                h = exp.run.sample_time_s
-                ref = sample_reference(traj, planned_samples(exp, traj), h)
-                check_reference(exp.plant, ref[0], ref[1], h)
+            # Every sample against [limits], the plant's joint limits and a wall-clock arm's safety.
+            h = exp.run.sample_time_s
+            validate_reference(exp, *sample_reference(traj, planned_samples(exp, traj), h))
         except ConfigError as exc:
             typer.echo(f"error: {_with_path(path, exc)}", err=True)
             bad += 1
@@ -348,10 +353,10 @@ def _main(
 
 
 def _register_commands() -> None:
-    """Commands that live in modules of their own: identify, emulate, info and replay."""
-    from ffotsmc_cli.cli import emulate, identify, sweep, view
+    """Commands that live in modules of their own: identify, emulate, info, replay, export, sweep."""
+    from ffotsmc_cli.cli import emulate, export, identify, sweep, view
 
-    for module in (identify, emulate, view, sweep):
+    for module in (identify, emulate, view, export, sweep):
         module.register(app)
     for command in app.registered_commands:
         _plain_metavars(command.callback)

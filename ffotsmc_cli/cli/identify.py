@@ -45,6 +45,7 @@ def identify_command(
     log_dir: Path | None = typer.Option(
         None, "--log-dir", help="Wall-clock plants: folder for each pass's log (default: [log] dir)."
     ),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress on stderr."),
 ) -> None:
     """Excite each joint, fit the diagonal Mo, Co of eq. (2) by least squares, print a TOML snippet.
 
@@ -77,6 +78,11 @@ def identify_command(
     try:
         exp, text = load_experiment(path)
         n = exp.n_joints
+        from ffotsmc_cli.run.setup import MAX_SAMPLES
+
+        h = exp.run.sample_time_s
+        if duration / h > MAX_SAMPLES:
+            raise _fail(f"--duration: {duration:g} s is more than {MAX_SAMPLES:.0e} samples at h = {h:g} s")
         if len(amps) not in (1, n):
             raise _fail(f"--amplitude-deg: expected 1 or {n} values, got {len(amps)}")
         pose = None
@@ -99,17 +105,18 @@ def identify_command(
             return
         if wall and getattr(exp.plant, "emulate", None) is None and not yes:
             raise _fail("this moves a real arm: check what it will do with --dry-run, then give --yes")
-        result = identify(
-            exp,
-            pose=None if pose is None else np.array(pose),
-            amplitude_rad=np.radians(amps if len(amps) > 1 else amps[0]),
-            duration_s=duration,
-            bandwidth_hz=bandwidth_hz,
-            delay_samples=delay,
-            passes=passes,
-            log_dir=None if log_dir is None else str(log_dir),
-            config_text=text,
-        )
+        with _progress(not quiet, f"identify: {duration:g} s of excitation on {n} joint{'s' * (n > 1)}"):
+            result = identify(
+                exp,
+                pose=None if pose is None else np.array(pose),
+                amplitude_rad=np.radians(amps if len(amps) > 1 else amps[0]),
+                duration_s=duration,
+                bandwidth_hz=bandwidth_hz,
+                delay_samples=delay,
+                passes=passes,
+                log_dir=None if log_dir is None else str(log_dir),
+                config_text=text,
+            )
     except ConfigError as exc:
         raise _fail(str(exc)) from None
     except IdentificationStopped as exc:
@@ -152,6 +159,22 @@ def identify_command(
         except OSError as exc:
             raise _fail(f"--out: cannot write {out}: {exc}", 1) from None
         typer.echo(f"wrote {out}", err=True)
+
+
+def _progress(enabled: bool, what: str):  # noqa: ANN202 - a context manager
+    """A spinner with the elapsed time on stderr while identification runs (a terminal only)."""
+    import contextlib
+    import sys
+
+    if not (enabled and sys.stderr.isatty()):
+        return contextlib.nullcontext()
+    from rich.console import Console
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    columns = (SpinnerColumn(), TextColumn(what), TimeElapsedColumn())
+    bar = Progress(*columns, console=Console(stderr=True), transient=True)
+    bar.add_task(what, total=None)
+    return bar
 
 
 def register(app: typer.Typer) -> None:

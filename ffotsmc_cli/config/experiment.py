@@ -7,13 +7,15 @@ length n_joints; a single number (or a one-element list) broadcasts to every joi
 
 from __future__ import annotations
 
+import difflib
 import math
 import tomllib
 from pathlib import Path
 from collections.abc import Sequence
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
 from pydantic import (
+    BaseModel,
     BeforeValidator,
     ConfigDict,
     Discriminator,
@@ -26,13 +28,16 @@ from pydantic import (
 )
 
 from ffotsmc_cli.config.types import (
+    MAX_CONFIG_BYTES,
     ConfigError,
     check_len as _check_len,
     per_joint as per_joint,  # re-exported: build.py uses config.per_joint
+    FloatList,
     NonNegativeList,
     PositiveList,
     UnitIntervalList,
     _Model,
+    read_regular_text,
 )
 from ffotsmc_cli.control.controller import CUSTOM, VARIANTS, Orders, canonical_variant
 
@@ -166,7 +171,9 @@ class OrdersConfig(_Model):
 class ControllerConfig(_Model):
     """[controller]: the law (18), (27), (14) and its per-joint gains."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True, populate_by_name=True)
+    model_config = ConfigDict(
+        extra="forbid", allow_inf_nan=False, frozen=True, populate_by_name=True, strict=True
+    )
 
     variant: str = "FFOTSMCSPO"
     lambda1: PositiveList
@@ -210,6 +217,39 @@ class ObserverConfig(_Model):
     g2: PositiveList | None = None
 
 
+#: Default of ``[limits] tracking_error_max`` (rad, or m for a prismatic joint): 0.5 rad
+#: (28.6 deg) is some ten times the largest error any shipped run reaches (SISO from
+#: 1.26 rad/s: 0.034 rad); a controller that is that far off is not tracking.
+DEFAULT_TRACKING_ERROR_MAX = 0.5
+
+
+class LimitsTable(_Model):
+    """[limits]: what a run must stay inside, per joint (rad, rad/s, rad/s^2; m for prismatic).
+
+    ``tracking_error_max`` ends a simulated run as "diverged" when |e| exceeds it;
+    the position limits (intersected with the plant's own joint limits) end it
+    when x leaves them, and with the velocity and acceleration limits they are
+    checked against every sample of the reference before the run (and by
+    ``validate``). Unset limits: only the plant's.
+    """
+
+    tracking_error_max: PositiveList = Field(default_factory=lambda: [DEFAULT_TRACKING_ERROR_MAX])
+    position_min: FloatList | None = None
+    position_max: FloatList | None = None
+    velocity_max: PositiveList | None = None
+    acceleration_max: PositiveList | None = None
+
+    @model_validator(mode="after")
+    def _order(self) -> LimitsTable:
+        lo, hi = self.position_min, self.position_max
+        if lo is not None and hi is not None:
+            m = max(len(lo), len(hi))
+            bad = [j + 1 for j in range(m) if not lo[j % len(lo)] < hi[j % len(hi)]]
+            if bad:
+                raise ValueError(f"limits.position_min must be below limits.position_max (joints {bad})")
+        return self
+
+
 class LogConfig(_Model):
     """[log]: where the MCAP file goes (relative paths: to the working directory)."""
 
@@ -228,6 +268,7 @@ class Experiment(_Model):
     controller: ControllerConfig
     observer: ObserverConfig = Field(default_factory=ObserverConfig)
     perturbation: PerturbationConfig = Field(default_factory=PerturbationConfig)
+    limits: LimitsTable = Field(default_factory=LimitsTable)
     log: LogConfig = Field(default_factory=LogConfig)
 
     @property
@@ -262,6 +303,7 @@ class Experiment(_Model):
             "trajectory": self.trajectory,
             "perturbation": self.perturbation,
             "perturbation.external_torque": self.perturbation.external_torque,
+            "limits": self.limits,
         }
         for sec_name, sec in sections.items():
             for fname, value in sec:
@@ -331,11 +373,62 @@ def _format_error(err: dict[str, Any], data: Any = None) -> str:
     return f"{loc}: {msg} (given: {given!r})"
 
 
+def _models_in(annotation: Any) -> set[type[BaseModel]]:
+    """The pydantic models an annotation holds (through Optional, list, dict, Annotated, unions)."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return {annotation}
+    out: set[type[BaseModel]] = set()
+    for arg in get_args(annotation):
+        out |= _models_in(arg)
+    return out
+
+
+def _known_keys(loc: tuple) -> list[str]:
+    """The keys (field names and aliases) of the table at ``loc[:-1]``, walking the models
+    from :class:`Experiment`; a part that is no field (a union tag, a dict key, a list
+    index) keeps the models it was found in."""
+    models: set[type[BaseModel]] = {Experiment}
+    for part in loc[:-1]:
+        nxt: set[type[BaseModel]] = set()
+        for m in models:
+            f = m.model_fields.get(part) if isinstance(part, str) else None
+            nxt |= _models_in(f.annotation) if f is not None else {m}
+        models = nxt
+    return sorted({k for m in models for n, f in m.model_fields.items() for k in (n, f.alias) if k})
+
+
+def _misspelt(errors: list[dict[str, Any]]) -> tuple[list[tuple[dict[str, Any], str]], set[tuple]]:
+    """Unknown keys close to a key of their table ("did you mean"), and the "missing"
+    errors they explain (the key the user meant to give)."""
+    missing = {tuple(e["loc"]) for e in errors if e["type"] == "missing"}
+    found, explained = [], set()
+    for e in errors:
+        if e["type"] != "extra_forbidden" or not isinstance(e["loc"][-1], str):
+            continue
+        loc = tuple(e["loc"])
+        siblings = [m[-1] for m in missing if m[:-1] == loc[:-1] and isinstance(m[-1], str)]
+        match = difflib.get_close_matches(loc[-1], siblings, n=1) or difflib.get_close_matches(
+            loc[-1], _known_keys(loc), n=1
+        )
+        if match:
+            found.append((e, match[0]))
+            explained.add((*loc[:-1], match[0]))
+    return found, explained
+
+
 def format_validation_error(exc: ValidationError, data: Any = None) -> str:
+    """The first error as one line (a misspelt key first, with the key it resembles), and
+    how many more there are."""
     errors = exc.errors()
-    first = _format_error(errors[0], data)
-    if len(errors) > 1:
-        first += f" [and {len(errors) - 1} more error(s)]"
+    misspelt, explained = _misspelt(errors)
+    if misspelt:
+        err, match = misspelt[0]
+        first = f"{_user_loc(err['loc'], data)}: unknown key, did you mean {match}?"
+        rest = [e for e in errors if e is not err and tuple(e["loc"]) not in explained]
+    else:
+        first, rest = _format_error(errors[0], data), errors[1:]
+    if rest:
+        first += f" [and {len(rest)} more error(s)]"
     return first
 
 
@@ -353,17 +446,14 @@ def parse_experiment(
 def read_document(path: str | Path) -> tuple[dict[str, Any], str]:
     """Read and parse a TOML file; return the document and its text (ConfigError, one line)."""
     p = Path(path)
-    if not p.exists():
-        raise ConfigError(f"{p}: config file not found")
-    if p.is_dir():
-        raise ConfigError(f"{p}: is a directory, not a config file")
-    try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{p}: cannot read config: {exc}") from None
+    text = read_regular_text(p, "config", MAX_CONFIG_BYTES)
     try:
         return tomllib.loads(text), text
     except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{p}: not valid TOML: tables or arrays nested too deep") from None
+    except ValueError as exc:  # e.g. an integer beyond Python's 4300-digit limit
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
 
 

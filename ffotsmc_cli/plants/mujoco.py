@@ -289,11 +289,12 @@ class MuJoCoArm(SimulatedArm):
         """``set_inertial``: MuJoCo's body masses and inertias (body 0 is the world), the
         payload on the end-effector body at its centre of mass; then the derived constants."""
         m = self.model
+        q, qd = self._qpos.copy(), self._qvel.copy()  # mj_setConst works in (and resets) the data
         m.body_mass[1:] *= link_mass_scale
         m.body_inertia[1:] *= link_mass_scale
         m.body_mass[self._ee] += payload_kg
         mujoco.mj_setConst(m, self.data)
-        self.reset(self._qpos.copy(), self._qvel.copy())  # (the kinematics data share the model)
+        self.reset(q, qd)  # (the kinematics data share the model)
 
     def _true_ee(self) -> NDArray[np.float64]:
         if self._has_offset:

@@ -104,8 +104,18 @@ def duration_s(exp: C.Experiment, trajectory: Trajectory) -> float:
     return 5.0
 
 
+#: Most samples a run may plan (its reference is sampled up front): 1e7, 5.6 h at 2 ms.
+MAX_SAMPLES = 10_000_000
+
+
 def planned_samples(exp: C.Experiment, trajectory: Trajectory) -> int:
-    return round(duration_s(exp, trajectory) / exp.run.sample_time_s)
+    """Samples of the run; more than :data:`MAX_SAMPLES` is a ConfigError (before any is sampled)."""
+    d, h = duration_s(exp, trajectory), exp.run.sample_time_s
+    if not d / h <= MAX_SAMPLES:
+        raise C.ConfigError(
+            f"run: {d:g} s at sample_time_s = {h:g} s is {d / h:.4g} samples; at most {MAX_SAMPLES:.0e}"
+        )
+    return round(d / h)
 
 
 def sample_reference(traj: Trajectory, samples: int, h: float) -> tuple[NDArray, NDArray, NDArray]:
@@ -367,7 +377,7 @@ def prepare(
     on any failure here it is closed again and nothing is left open. An existing
     log file is never replaced unless ``overwrite`` (FileExistsError, before the
     plant is built). ``view``: a ``viewer.live.LiveViewSpec`` to watch the run live."""
-    from ffotsmc_cli.run.safety import check_reference
+    from ffotsmc_cli.run.safety import check_reference, check_reference_limits, run_limits
 
     variant = canonical_variant(variant or exp.controller.variant)
     h = exp.run.sample_time_s
@@ -378,6 +388,7 @@ def prepare(
     ref_x, ref_v, ref_a = sample_reference(traj, planned, h)
     if cls.clock == "wall":  # the arm's limits, before its bus is even opened
         check_reference(exp.plant, ref_x, ref_v, h)
+    check_reference_limits(run_limits(exp), ref_x, ref_v, ref_a, h)  # [limits] (issue 9)
     path = Path(log_path) if log_path else default_log_path(exp)
     if not overwrite and (path.exists() or path.is_symlink()):
         raise FileExistsError(17, "log file exists (use --force to replace it)", str(path))
@@ -390,6 +401,7 @@ def prepare(
         raise
     try:
         plant.connect()
+        check_reference_limits(run_limits(exp, plant), ref_x, ref_v, ref_a, h)  # and the plant's
         ref_ee = plant.forward_kinematics(ref_x) if KINEMATICS in plant.capabilities else None
         meta = run_metadata(exp, variant, plant, planned, config_label)
         attachments, inputs = attachments_for(exp)

@@ -63,7 +63,16 @@ class Task:
 
 
 def run_task(task: Task) -> dict[str, Any]:
-    """Run one experiment and return its results row (never raises for a bad run)."""
+    """Run one experiment and return its results row (never raises for a bad run). A
+    stop that reaches the worker outside the run's own loop (before it, or while its
+    temporary log is removed) makes the row "interrupted", which is not a result."""
+    try:
+        return _run_task(task)
+    except KeyboardInterrupt:
+        return {"point": task.point, "variant": task.variant, "seed": task.seed, "status": "interrupted"}
+
+
+def _run_task(task: Task) -> dict[str, Any]:
     from ffotsmc_cli.config import ConfigError, load_experiment
     from ffotsmc_cli.run import run_experiment
 
@@ -144,10 +153,13 @@ class Stop:
 
 
 def _worker_init() -> None:
-    """In each local worker: die with the parent, and let the run's own StopFlag
-    (installed per run) take SIGINT/SIGTERM rather than the parent's handler."""
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    """In each local worker: die with the parent, and take SIGINT/SIGTERM only inside
+    a run. Between runs both are ignored, so a stop can never raise in the pool's own
+    code (which would leave the pool hanging); during a run the run's StopFlag takes
+    them and the run ends "interrupted" with its log closed (:func:`run_local` keeps
+    asking until every run in flight has ended)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
         import ctypes
 
@@ -208,17 +220,37 @@ def run_local(tasks: Sequence[Task], jobs: int, on_row: OnRow, stop: Stop) -> No
                 inflight.clear()
         finally:
             if stop.requested:
-                _interrupt_workers(pool)
-                for f in list(inflight):  # the runs in progress end "interrupted"
-                    if f.cancel():
-                        continue
-                    try:
-                        row = f.result(timeout=30)
-                    except Exception:  # noqa: BLE001, S112 - a worker that died on the signal
-                        continue
-                    if row.get("status") != "interrupted":
-                        on_row(row)
+                _stop_runs(pool, inflight, on_row)
             pool.shutdown(wait=True, cancel_futures=True)
+
+
+#: Seconds a stopped sweep waits for the runs in flight to end before killing their workers.
+STOP_GRACE_S = 10.0
+
+
+def _stop_runs(pool: Any, inflight: dict[Any, Task], on_row: OnRow) -> None:
+    """After a stop: cancel what has not started, ask the running runs to stop (again
+    every half second: a worker between two runs ignores it), keep the rows of runs
+    that finished anyway, and kill workers still busy after :data:`STOP_GRACE_S`."""
+    from concurrent.futures import wait
+
+    running = [f for f in inflight if not f.cancel()]
+    deadline = time.monotonic() + STOP_GRACE_S
+    while running and time.monotonic() < deadline:
+        _interrupt_workers(pool)
+        done, _ = wait(running, timeout=0.5)
+        for f in done:
+            running.remove(f)
+            try:
+                row = f.result()
+            except BaseException:  # noqa: BLE001, S112 - a worker stopped or dead on the signal
+                continue
+            if row.get("status") != "interrupted":
+                on_row(row)
+    if running:
+        for proc in list(getattr(pool, "_processes", {}).values()):
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.kill(proc.pid, signal.SIGKILL)
 
 
 def _interrupt_workers(pool: Any) -> None:
