@@ -163,7 +163,9 @@ def _run_loaded(path, exp, text, variant, log, quiet, dry_run, gui, force) -> No
 
 @app.command()
 def compare(
-    inputs: list[str] = typer.Argument(..., help="One experiment config, or finished .mcap logs."),
+    inputs: list[str] = typer.Argument(
+        ..., help="One experiment config, several (one column each, by variant), or finished .mcap logs."
+    ),
     variants: str = typer.Option("all", "--variants", help="'all' or a comma list (configs only)."),
     fmt: str = typer.Option("table", "--format", help="table | markdown | csv | json"),
     out: Path | None = typer.Option(None, "--out", help="Write the table to this file."),
@@ -174,7 +176,7 @@ def compare(
     ),
     sets: list[str] = typer.Option([], "--set", help=SET_HELP + " Configs only."),
 ) -> None:
-    """MAE table (eq. (37)) of several variants on one config, or of finished logs."""
+    """MAE table (eq. (37)) of several variants on one config, of several configs, or of finished logs."""
     from ffotsmc_cli.analysis.mae import build_table, mae_for_table, render, table_from_logs
     from ffotsmc_cli.config import ConfigError
     from ffotsmc_cli.logs import LogError
@@ -183,7 +185,7 @@ def compare(
         raise _fail(f"--format: expected table, markdown, csv or json, got {fmt!r}")
     logs = [i for i in inputs if i.endswith(".mcap")]
     if logs and len(logs) != len(inputs):
-        raise _fail("compare takes either one config or .mcap logs, not both")
+        raise _fail("compare takes configs or .mcap logs, not both")
     if logs and sets:
         raise _fail("--set: only for a config; a finished log cannot be changed")
     if logs:
@@ -193,14 +195,21 @@ def compare(
             raise _fail(str(exc)) from None
         log_paths = logs
     else:
-        if len(inputs) != 1:
-            raise _fail("compare takes one config (with --variants) or several .mcap logs")
         from ffotsmc_cli.run.compare import run_variants
 
-        path, exp, text = _load(inputs[0], sets)
-        names = _variants_arg(variants)
+        if len(inputs) == 1:
+            path, exp, text = _load(inputs[0], sets)
+            names = _variants_arg(variants)
+        else:  # several configs (e.g. tuned ones): each runs with its own controller.variant
+            from ffotsmc_cli.tune.compare import run_configs
+
+            loaded = [_load(i, sets) for i in inputs]
+            path, names = loaded[0][0], [e.controller.variant for _, e, _ in loaded]
         try:
-            results = run_variants(exp, text, names, log_dir=log_dir, jobs=jobs, config_label=str(path))
+            if len(inputs) == 1:
+                results = run_variants(exp, text, names, log_dir=log_dir, jobs=jobs, config_label=str(path))
+            else:
+                results = run_configs(loaded, log_dir=log_dir, jobs=jobs)
         except ConfigError as exc:
             raise _fail(_with_path(path, exc)) from None
         except OSError as exc:
@@ -319,9 +328,9 @@ def _main(
 
 def _register_commands() -> None:
     """Commands that live in modules of their own: identify, emulate, info and replay."""
-    from ffotsmc_cli.cli import emulate, identify, sweep, view
+    from ffotsmc_cli.cli import emulate, identify, sweep, tune, view
 
-    for module in (identify, emulate, view, sweep):
+    for module in (identify, emulate, view, sweep, tune):
         module.register(app)
     for command in app.registered_commands:
         _plain_metavars(command.callback)

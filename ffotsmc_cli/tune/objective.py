@@ -1,0 +1,129 @@
+"""What a trial is scored by: MAE of eq. (37), over rows, over Monte-Carlo draws.
+
+* ``mean`` (default): the mean over the rows of the MAE table (joints in deg,
+  or mm for a prismatic joint, then x, y, z in mm where the plant has them);
+* a row name (``joint1``, ``z``): that row alone;
+* robust (``--sweep FILE --draws K``): the run is repeated on K draws of the sweep
+  file's random axes (its ``[set]`` too), the same K draws, paired, for every
+  trial and every variant; the score is the mean (``--robust mean``) or the 90th
+  percentile (``--robust p90``) over the draws of the per-draw score above.
+
+A run that does not complete (diverged, crashed, safety stop) makes the trial
+fail: it is not scored. A trial is one or more sweep ``Task``s, run by the
+sweep's executors (``sweep/runner.py``), so a trial's row is the same whichever
+machine ran it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ffotsmc_cli.config.overrides import Override
+from ffotsmc_cli.config.types import ConfigError
+from ffotsmc_cli.sweep.runner import Task
+
+ROBUST = ("mean", "p90")
+
+
+@dataclass(frozen=True)
+class Objective:
+    """How rows become one number, and on which draws."""
+
+    row: str = "mean"
+    robust: str = "mean"
+    #: Each draw's overrides (a sweep's fixed keys, random axes and perturbation.seed);
+    #: one empty draw for the plain objective.
+    draws: tuple[tuple[Override, ...], ...] = ((),)
+    #: Where the draws came from (for the report), e.g. "sweeps/siso-montecarlo, 8 draws".
+    source: str = ""
+
+    @property
+    def is_robust(self) -> bool:
+        return len(self.draws) > 1 or bool(self.source)
+
+    def describe(self) -> str:
+        rows = "mean MAE over rows (deg/mm)" if self.row == "mean" else f"MAE of {self.row}"
+        if not self.is_robust:
+            return rows
+        agg = "mean" if self.robust == "mean" else "90th percentile"
+        return f"{agg} over {len(self.draws)} draws ({self.source}) of the {rows}"
+
+    def score_row(self, mae: dict[str, float]) -> float:
+        """One run's score; NaN if the row is missing or not finite."""
+        if self.row == "mean":
+            vals = list(mae.values())
+            return float(np.mean(vals)) if vals and all(math.isfinite(v) for v in vals) else math.nan
+        v = mae.get(self.row)
+        if v is None:
+            raise ConfigError(f"--objective: no row {self.row!r}; this plant's rows are {', '.join(mae)}")
+        return float(v)
+
+    def aggregate(self, scores: Sequence[float]) -> float:
+        if self.robust == "p90":
+            return float(np.percentile(scores, 90))
+        return float(np.mean(scores))
+
+    def tasks(
+        self, base: str, variant: str, fixed: Sequence[Override], tuned: Sequence[Override], name: str
+    ) -> list[Task]:
+        """The runs of one trial: base + --set + tuned values + each draw's overrides."""
+        return [
+            Task(d, variant, _seed(ovs), base, (*fixed, *tuned, *ovs), None, name)
+            for d, ovs in enumerate(self.draws)
+        ]
+
+
+def _seed(ovs: Sequence[Override]) -> int:
+    for o in ovs:
+        if o.key == "perturbation.seed":
+            return int(o.value)
+    return 0
+
+
+def robust_draws(sweep_path: str, draws: int, space_keys: Sequence[str]) -> tuple[tuple[Override, ...], ...]:
+    """K draws of a sweep file's random axes (with its [set]); a grid axis is refused,
+    as is a key both swept and tuned (the draw would overwrite the trial's value)."""
+    from ffotsmc_cli.config.builtin import resolve_config
+    from ffotsmc_cli.sweep.spec import load_sweep
+
+    sweep = load_sweep(resolve_config(sweep_path))
+    if sweep.grid:
+        raise ConfigError(
+            f"--sweep: {sweep.path}: grid axis {sweep.grid[0].key[0]!r}; robust tuning draws random axes only"
+        )
+    if not sweep.random:
+        raise ConfigError(f"--sweep: {sweep.path}: no random axis to draw")
+    swept = {k for a in sweep.random for k in a.key} | {o.key for o in sweep.fixed}
+    both = sorted(swept & set(space_keys))
+    if both:
+        raise ConfigError(f"--sweep: {both[0]} is both swept and tuned")
+    points = dataclasses.replace(sweep, samples=draws).points()
+    return tuple(p.overrides for p in points)
+
+
+def parse_objective(objective: str, robust: str) -> tuple[str, str]:
+    row = objective.strip()
+    if not row:
+        raise ConfigError("--objective: expected 'mean' or a row name (joint1, x, ...)")
+    if robust not in ROBUST:
+        raise ConfigError(f"--robust: expected mean or p90, got {robust!r}")
+    return row, robust
+
+
+def rows_score(rows: Sequence[dict[str, Any]], objective: Objective) -> tuple[float | None, str]:
+    """All of a trial's rows -> (score, "") or (None, why it failed)."""
+    scores = []
+    for r in rows:
+        if r.get("status") != "completed":
+            return None, f"draw {r.get('point', 0)}: {r.get('status')}: {r.get('reason', '')}".rstrip(": ")
+        s = objective.score_row(r["mae"])
+        if not math.isfinite(s):
+            return None, f"draw {r.get('point', 0)}: MAE not finite"
+        scores.append(s)
+    return objective.aggregate(scores), ""

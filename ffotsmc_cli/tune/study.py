@@ -1,0 +1,370 @@
+"""One variant's tuning: an Optuna study driven by ask/tell, its trials run as sweep tasks.
+
+The parent process alone talks to the study (``study.ask`` / ``study.tell``); a
+trial's runs are :class:`~ffotsmc_cli.sweep.runner.Task`\\ s executed in-process
+(one worker), on the sweep's forked pool (``--jobs N``) or on a Dask cluster
+(``--scheduler``), by the sweep's own executors. So a SQLite study needs no shared
+file system, and the Dask workers need no access to the storage. Up to ``jobs``
+trials are asked at once; TPE's ``constant_liar`` keeps them apart.
+
+**Failed trials** (a run that diverged, crashed, stopped for safety, or scored a
+non-finite MAE) are told ``TrialState.FAIL`` with the reason as a user attribute;
+they count against the budget (a gain that diverges is an answer) but are never
+scored. **Pruning** happens between the Monte-Carlo draws of a robust objective:
+after each draw the running mean of the scores so far is reported
+(``trial.report``) and Optuna's ``MedianPruner`` may stop the trial
+(``TrialState.PRUNED``). A plain objective is one run, with nothing in between
+to report: stopping inside a run would need the lock-step loop to call back into
+the study from the worker (which, on Dask, has no storage to call), so it is not
+done; a run that diverges already ends at the divergence.
+
+**Resuming**: the study lives in the storage under its name; running the same
+command again continues it until the budget (trials with an outcome) is reached.
+The study keeps a fingerprint of what it optimises (base config, variant, space,
+--set, objective, seed); a different one is refused. The parent beats Optuna's
+heartbeat (``RDBStorage(heartbeat_interval=...)``) for the trials it has in
+flight, so the trials of a killed tuning are failed by
+``optuna.storages.fail_stale_trials`` once their grace period has passed, and are
+not counted (they have no outcome).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import threading
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ffotsmc_cli.config.overrides import Override
+from ffotsmc_cli.config.types import ConfigError
+from ffotsmc_cli.sweep.runner import Stop, Task, run_dask, run_local, run_task
+from ffotsmc_cli.tune.objective import Objective, rows_score
+from ffotsmc_cli.tune.space import Param
+
+#: Seconds between heartbeats of the trials in flight, and after which a silent trial is stale.
+HEARTBEAT_S = 5
+GRACE_S = 30
+#: The study's user attribute holding the fingerprint of what it optimises.
+FINGERPRINT = "ffotsmc:fingerprint"
+#: Outcomes that count against the budget (an interrupted or stale trial does not).
+COUNTED = ("completed", "failed", "pruned")
+
+
+@dataclass
+class TuneSpec:
+    """What one study optimises."""
+
+    base: Path
+    variant: str
+    params: list[Param]
+    fixed: list[Override]
+    objective: Objective
+    trials: int
+    seed: int
+    study_name: str
+    storage: str
+    pruner: str = "median"
+
+    def fingerprint(self) -> str:
+        doc = {
+            "base": self.base.read_text(encoding="utf-8"),
+            "variant": self.variant,
+            "space": [p.__dict__ for p in self.params],
+            "fixed": [str(o) for o in self.fixed],
+            "objective": [self.objective.row, self.objective.robust],
+            "draws": [[str(o) for o in d] for d in self.objective.draws],
+            "seed": self.seed,
+            "pruner": self.pruner,
+        }
+        return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+@dataclass
+class TuneOutcome:
+    study: Any
+    already_done: int
+    ran: int = 0
+    counts: dict[str, int] = field(default_factory=dict)
+    wall_s: float = 0.0
+    stopped_by: int | None = None
+
+
+def counted(study: Any) -> int:
+    return sum(1 for t in study.get_trials(deepcopy=False) if t.user_attrs.get("outcome") in COUNTED)
+
+
+def default_storage(log_dir: str, config_name: str) -> str:
+    folder = Path(log_dir)
+    folder.mkdir(parents=True, exist_ok=True)
+    return f"sqlite:///{folder / f'tune-{config_name}.db'}"
+
+
+def open_study(spec: TuneSpec) -> Any:
+    """Create or load the study; refuse one that optimises something else."""
+    import optuna
+    from sqlalchemy.exc import SQLAlchemyError
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            storage = optuna.storages.RDBStorage(
+                spec.storage, heartbeat_interval=HEARTBEAT_S, grace_period=GRACE_S
+            )
+    except (SQLAlchemyError, ValueError, ImportError, ModuleNotFoundError) as exc:
+        raise ConfigError(f"--storage: cannot open {spec.storage}: {str(exc).splitlines()[0]}") from None
+    sampler = optuna.samplers.TPESampler(seed=spec.seed, constant_liar=True)
+    pruner: Any = (
+        optuna.pruners.MedianPruner(n_startup_trials=5, n_warmup_steps=1)
+        if spec.pruner == "median"
+        else optuna.pruners.NopPruner()
+    )
+    study = optuna.create_study(
+        storage=storage,
+        sampler=sampler,
+        pruner=pruner,
+        study_name=spec.study_name,
+        direction="minimize",
+        load_if_exists=True,
+    )
+    fp = spec.fingerprint()
+    have = study.user_attrs.get(FINGERPRINT)
+    if have is None:
+        study.set_user_attr(FINGERPRINT, fp)
+        study.set_user_attr("variant", spec.variant)
+        study.set_user_attr("base", str(spec.base))
+        study.set_user_attr("objective", spec.objective.describe())
+        study.set_user_attr("seed", spec.seed)
+    elif have != fp:
+        raise ConfigError(
+            f"study {spec.study_name!r} in {spec.storage} tunes something else (base config, variant, "
+            "space, --set, objective or seed differ); give another --study name"
+        )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        optuna.storages.fail_stale_trials(study)
+    return study
+
+
+def base_point(spec: TuneSpec) -> dict[str, float] | None:
+    """The config's own gains as a point of the space (factor 1 for a scaled key), or
+    None when one of them lies outside the space or is not one number."""
+    from ffotsmc_cli.config.experiment import read_document
+    from ffotsmc_cli.config.overrides import apply_overrides
+
+    data = apply_overrides(read_document(spec.base)[0], spec.fixed)
+    point: dict[str, float] = {}
+    for p in spec.params:
+        if p.scale:
+            value: Any = 1.0
+        else:
+            node: Any = data
+            for part in p.key.split("[", 1)[0].split("."):
+                node = node.get(part) if isinstance(node, dict) else None
+            ov = p.override(0.0)
+            if isinstance(node, list):
+                node = (
+                    node[ov.index]
+                    if ov.index is not None and ov.index < len(node)
+                    else (node[0] if ov.index is None and len(set(node)) == 1 else None)
+                )
+            value = node
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or not p.low <= value <= p.high:
+            return None
+        point[p.key] = float(value)
+    return point
+
+
+class _Heartbeat:
+    """Beats Optuna's heartbeat for the trials in flight (see the module docstring)."""
+
+    def __init__(self, storage: Any) -> None:
+        self.storage = storage
+        self.ids: set[int] = set()
+        self._lock = threading.Lock()
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="ffotsmc-tune-heartbeat", daemon=True)
+
+    def __enter__(self) -> _Heartbeat:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._done.set()
+        self._thread.join(timeout=5)
+
+    def add(self, trial_id: int) -> None:
+        with self._lock:
+            self.ids.add(trial_id)
+        self.storage.record_heartbeat(trial_id)
+
+    def discard(self, trial_id: int) -> None:
+        with self._lock:
+            self.ids.discard(trial_id)
+
+    def _run(self) -> None:
+        while not self._done.wait(HEARTBEAT_S / 2):
+            with self._lock:
+                ids = list(self.ids)
+            for tid in ids:
+                try:
+                    self.storage.record_heartbeat(tid)
+                except Exception:  # noqa: BLE001, S112 - a finished trial or a lost connection: next beat
+                    continue
+
+
+def _execute(tasks: Sequence[Task], jobs: int, scheduler: str | None, stop: Stop) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = []
+    if scheduler:
+        run_dask(tasks, scheduler, rows.append, stop)
+    elif jobs <= 1 or len(tasks) == 1:
+        for t in tasks:  # in this process: no fork per trial
+            rows.append(run_task(t))
+            if rows[-1]["status"] == "interrupted" or stop.requested:
+                break
+    else:
+        run_local(tasks, jobs, rows.append, stop)
+    return rows
+
+
+OnTrial = Callable[[Any, str], None]
+
+
+def run_study(
+    spec: TuneSpec,
+    *,
+    jobs: int = 1,
+    scheduler: str | None = None,
+    on_trial: OnTrial | None = None,
+) -> TuneOutcome:
+    """Run trials until ``spec.trials`` have an outcome (module docstring)."""
+    from optuna.trial import TrialState
+
+    study = open_study(spec)
+    outcome = TuneOutcome(study, already_done=counted(study))
+    if not study.trials:
+        point = base_point(spec)
+        if point is not None:  # trial 0: the config's own gains, scored like any other
+            study.enqueue_trial(point, user_attrs={"origin": "config"})
+    storage = study._storage  # noqa: SLF001 - the heartbeat needs the storage the study uses
+    started = time.monotonic()
+    name = f"tune-{spec.study_name}"
+    objective = spec.objective
+    try:
+        with Stop() as stop, _Heartbeat(storage) as beat:
+            while counted(study) < spec.trials and not stop.requested:
+                n = min(max(1, jobs), spec.trials - counted(study))
+                with warnings.catch_warnings():  # "heartbeat is meant for optimize": we beat it here
+                    warnings.simplefilter("ignore", UserWarning)
+                    batch = [study.ask() for _ in range(n)]
+                tuned: dict[int, list[Override]] = {}
+                for t in batch:
+                    beat.add(t._trial_id)  # noqa: SLF001
+                    tuned[t.number] = [
+                        p.override(t.suggest_float(p.key, p.low, p.high, log=p.log)) for p in spec.params
+                    ]
+                    t.set_user_attr("overrides", [str(o) for o in tuned[t.number]])
+                tasks = {
+                    t.number: objective.tasks(str(spec.base), spec.variant, spec.fixed, tuned[t.number], name)
+                    for t in batch
+                }
+                rows: dict[int, list[dict[str, Any]]] = {t.number: [] for t in batch}
+                active = {t.number: t for t in batch}
+                interrupted = False
+                for d in range(len(objective.draws)):
+                    todo = [
+                        Task(num, tk.variant, tk.seed, tk.base, tk.overrides, None, tk.sweep_name)
+                        for num in active
+                        for tk in [tasks[num][d]]
+                    ]
+                    got = {r["point"]: r for r in _execute(todo, jobs, scheduler, stop)}
+                    for num in list(active):
+                        r = got.get(num)
+                        if r is None or r["status"] == "interrupted":
+                            interrupted = True
+                            continue
+                        rows[num].append(r)
+                        trial = active[num]
+                        score, why = rows_score(rows[num], objective)
+                        if score is None:
+                            _finish(study, trial, rows[num], objective, TrialState.FAIL, "failed", why)
+                            outcome.counts["failed"] = outcome.counts.get("failed", 0) + 1
+                            del active[num]
+                        elif d < len(objective.draws) - 1:
+                            trial.report(score_mean(rows[num], objective), d)
+                            if trial.should_prune():
+                                _finish(
+                                    study,
+                                    trial,
+                                    rows[num],
+                                    objective,
+                                    TrialState.PRUNED,
+                                    "pruned",
+                                    f"after {d + 1} draws",
+                                )
+                                outcome.counts["pruned"] = outcome.counts.get("pruned", 0) + 1
+                                del active[num]
+                        if num not in active:
+                            beat.discard(trial._trial_id)  # noqa: SLF001
+                            outcome.ran += 1
+                            if on_trial:
+                                on_trial(study.trials[num], "")
+                    if interrupted or stop.requested:
+                        break
+                for num, trial in active.items():
+                    beat.discard(trial._trial_id)  # noqa: SLF001
+                    if interrupted or stop.requested or len(rows[num]) < len(objective.draws):
+                        trial.set_user_attr("outcome", "interrupted")
+                        study.tell(trial, state=TrialState.FAIL)
+                        continue
+                    score, _ = rows_score(rows[num], objective)
+                    _finish(study, trial, rows[num], objective, TrialState.COMPLETE, "completed", "", score)
+                    outcome.counts["completed"] = outcome.counts.get("completed", 0) + 1
+                    outcome.ran += 1
+                    if on_trial:
+                        on_trial(study.trials[num], "")
+                if interrupted and not stop.requested:
+                    stop.signal = 2  # a run caught SIGINT itself (in-process): stop as the user asked
+            outcome.stopped_by = stop.signal
+    finally:
+        outcome.wall_s = time.monotonic() - started
+    return outcome
+
+
+def score_mean(rows: Sequence[dict[str, Any]], objective: Objective) -> float:
+    """The running value the pruner sees: the mean of the draws' scores so far."""
+    vals = [objective.score_row(r["mae"]) for r in rows]
+    return float(sum(vals) / len(vals))
+
+
+def _finish(
+    study: Any,
+    trial: Any,
+    rows: Sequence[dict[str, Any]],
+    objective: Objective,
+    state: Any,
+    outcome: str,
+    reason: str,
+    value: float | None = None,
+) -> None:
+    first = rows[0] if rows else {}
+    trial.set_user_attr("outcome", outcome)
+    if reason:
+        trial.set_user_attr("reason", reason)
+    if first.get("mae"):
+        trial.set_user_attr("mae", first["mae"])  # draw 0 (the plain objective: the run)
+    trial.set_user_attr("wall_s", sum(float(r.get("wall_s") or 0.0) for r in rows))
+    if len(rows) > 1:
+        trial.set_user_attr("scores", [objective.score_row(r["mae"]) for r in rows if r.get("mae")])
+    if value is not None and not math.isfinite(value):
+        state, value = type(state).FAIL, None
+    if value is None:
+        study.tell(trial, state=state)
+    else:
+        study.tell(trial, value, state=state)
