@@ -41,7 +41,9 @@ def tune(  # noqa: PLR0913 - one option per knob of the issue
     storage: str | None = typer.Option(
         None, "--storage", help="Optuna storage URL (default: sqlite:///<log.dir>/tune-<name>.db)."
     ),
-    study: str | None = typer.Option(None, "--study", help="Study name (default: <name>-<VARIANT>)."),
+    study: str | None = typer.Option(
+        None, "--study", help="Study name (default: <config>-<VARIANT>-<hash of the settings>)."
+    ),
     pruner: str = typer.Option("median", "--pruner", help="median | none (prunes between draws)."),
     jobs: int | None = typer.Option(None, "--jobs", "-j", min=1, help="Local worker processes (default 1)."),
     scheduler: str | None = typer.Option(
@@ -92,11 +94,17 @@ def tune(  # noqa: PLR0913 - one option per knob of the issue
     for v in names:
         results[v] = _tune_one(
             path, v, params, fixed, obj, trials, seed, storage,
-            f"{study or exp.name}-{v}", pruner, jobs, scheduler,
+            _study_name(study, v, len(names)), pruner, jobs, scheduler,
             targets[v], plot if not many else None, force, quiet,
         )  # fmt: skip
     if len(names) > 1 or variants is not None:
         _comparison(path, exp, fixed, names, results, targets, fmt, jobs)
+
+
+def _study_name(given: str | None, variant: str, n_variants: int) -> str | None:
+    if given is None:
+        return None  # _tune_one names it by the settings
+    return given if n_variants == 1 else f"{given}-{variant}"
 
 
 def _default_storage(exp: Any) -> str:
@@ -162,7 +170,7 @@ def _plan(config, variant, variants, sets, space, objective, sweep, draws, robus
         raise ConfigError(f"--objective: no row {row!r}; expected mean or one of {', '.join(rows)}")
     if sweep is not None:
         ovs = robust_draws(sweep, draws, [p.key for p in params])
-        obj = Objective(row, robust, ovs, f"{sweep}, {draws} draws")
+        obj = Objective(row, robust, ovs, sweep)
     else:
         obj = Objective(row)
     return path, exp, names, params, fixed, obj
@@ -177,12 +185,17 @@ def _tune_one(  # noqa: PLR0913
     from ffotsmc_cli.tune.output import open_new, plot_history
     from ffotsmc_cli.tune.study import TuneSpec, run_study
 
-    spec = TuneSpec(path, variant, params, fixed, obj, trials, seed, study_name, storage, pruner)
+    spec = TuneSpec(path, variant, params, fixed, obj, trials, seed, study_name or "", storage, pruner)
+    if not study_name:  # the same command resumes its study; other settings make another one
+        spec.study_name = study_name = f"{path.stem}-{variant}-{spec.fingerprint()[:8]}"
 
     def on_trial(t: Any, _: str) -> None:
         if quiet:
             return
-        value = f"{t.value:.6g}" if t.value is not None else t.user_attrs.get("outcome", "?")
+        outcome = t.user_attrs.get("outcome", "?")
+        value = f"{t.value:.6g}" if t.value is not None else outcome
+        if outcome == "pruned":
+            value = f"pruned at {value}"
         why = t.user_attrs.get("reason", "")
         typer.echo(f"  {variant} trial {t.number}: {value}{'  (' + why + ')' if why else ''}", err=True)
 
@@ -191,13 +204,15 @@ def _tune_one(  # noqa: PLR0913
     except ConfigError as exc:
         raise fail(str(exc)) from None
     st = outcome.study
-    c = counts(st)
+    c = counts(st, trials)
     typer.echo(f"study      {study_name} in {storage}")
     typer.echo(
         f"trials     {sum(c.values())} of {trials} ({', '.join(f'{v} {k}' for k, v in sorted(c.items()))});"
         f" this call ran {outcome.ran} in {outcome.wall_s:.1f} s"
         + (f", {outcome.already_done} were already done" if outcome.already_done else "")
     )
+    if outcome.already_done > trials:
+        typer.echo(f"note       the study holds {outcome.already_done} trials; its first {trials} are used")
     if outcome.stopped_by is not None:
         typer.echo("interrupted: run the same command again to continue the study", err=True)
         raise typer.Exit(
@@ -207,7 +222,7 @@ def _tune_one(  # noqa: PLR0913
     if first is not None:
         value = f"{first.value:.6g}" if first.value is not None else first.user_attrs.get("outcome")
         typer.echo(f"config     {value} (trial {first.number}: the config's own gains)")
-    best = best_trial(st)
+    best = best_trial(st, trials)
     if best is None:
         raise fail(f"{variant}: no trial completed (every one failed); nothing written", EXIT_RUN_FAILED)
     typer.echo(f"best       {best.value:.6g} (trial {best.number}): {obj.describe()}")

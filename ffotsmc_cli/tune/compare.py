@@ -46,7 +46,7 @@ def run_configs(
     for path, exp, _ in loaded:
         v = exp.controller.variant
         if v in seen:
-            raise C.ConfigError(f"compare: {seen[v]} and {path} are both {v}; one config per variant")
+            raise C.ConfigError(f"{path}: {v}, as {seen[v]} is; compare takes one config per variant")
         seen[v] = path
         if exp.plant.type != first.plant.type or exp.n_joints != first.n_joints:
             raise C.ConfigError(

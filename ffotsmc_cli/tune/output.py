@@ -30,19 +30,24 @@ def open_new(path: Path, force: bool, binary: bool = False) -> Any:
     return open(path, mode) if binary else open(path, mode, encoding="utf-8")  # noqa: SIM115
 
 
-def best_trial(study: Any) -> Any | None:
-    try:
-        return study.best_trial
-    except ValueError:  # no completed trial
-        return None
+def budget_trials(study: Any, budget: int) -> list[Any]:
+    """The first ``budget`` trials with an outcome: a study run on with a larger
+    --trials before holds more, and a fair comparison looks at the same number."""
+    done = [t for t in study.get_trials(deepcopy=False) if t.user_attrs.get("outcome") in COUNTED]
+    return sorted(done, key=lambda t: t.number)[:budget]
 
 
-def counts(study: Any) -> dict[str, int]:
+def best_trial(study: Any, budget: int) -> Any | None:
+    """The best completed trial within the budget (None if none completed)."""
+    done = [t for t in budget_trials(study, budget) if t.user_attrs.get("outcome") == "completed"]
+    return min(done, key=lambda t: (t.value, t.number)) if done else None
+
+
+def counts(study: Any, budget: int) -> dict[str, int]:
     out: dict[str, int] = {}
-    for t in study.get_trials(deepcopy=False):
-        o = t.user_attrs.get("outcome")
-        if o in COUNTED:
-            out[o] = out.get(o, 0) + 1
+    for t in budget_trials(study, budget):
+        o = t.user_attrs["outcome"]
+        out[o] = out.get(o, 0) + 1
     return out
 
 
@@ -63,7 +68,7 @@ def _relocate_paths(node: Any, src: Path, dst: Path, top: bool = True) -> Any:
 
 def best_config_text(spec: TuneSpec, study: Any, out: Path) -> str:
     """The ready-to-run TOML of the best trial (module docstring)."""
-    best = best_trial(study)
+    best = best_trial(study, spec.trials)
     if best is None:
         raise ValueError("no trial completed: nothing to write")
     tuned = [p.override(best.params[p.key]) for p in spec.params]
@@ -71,7 +76,7 @@ def best_config_text(spec: TuneSpec, study: Any, out: Path) -> str:
     data["name"] = f"{data.get('name', 'tuned')}-{spec.variant.lower()}-tuned"
     data.setdefault("controller", {})["variant"] = spec.variant
     data = _relocate_paths(data, spec.base.parent, out.parent)
-    c = counts(study)
+    c = counts(study, spec.trials)
     mae = best.user_attrs.get("mae", {})
     lines = [
         f"# Tuned by `ffotsmc tune` for {spec.variant}: Optuna TPE sampler, seed {spec.seed}.",
@@ -90,11 +95,7 @@ def best_config_text(spec: TuneSpec, study: Any, out: Path) -> str:
 
 def best_trials_table(spec: TuneSpec, study: Any, n: int = 5) -> str:
     """The ``n`` best completed trials: number, value, and each parameter."""
-    done = [
-        t
-        for t in study.get_trials(deepcopy=False)
-        if t.value is not None and t.user_attrs.get("outcome") == "completed"
-    ]
+    done = [t for t in budget_trials(study, spec.trials) if t.user_attrs.get("outcome") == "completed"]
     done.sort(key=lambda t: t.value)
     keys = [p.key for p in spec.params]
     head = ["trial", "value", *(f"{p.key} (x)" if p.scale else p.key for p in spec.params)]

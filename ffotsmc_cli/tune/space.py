@@ -71,7 +71,7 @@ def parse_space(table: Any, source: str) -> list[Param]:
         raise ConfigError(f"{source}: tune.space: expected a table of KEY = {{ low, high }} entries")
     params: list[Param] = []
     for key, raw in table.items():
-        where = f"{source}: tune.space.{key!r}" if "." in key else f"{source}: tune.space.{key}"
+        where = f'{source}: tune.space."{key}"' if "." in key else f"{source}: tune.space.{key}"
         try:
             parse_override(f"{key}=0")
         except ConfigError as exc:
