@@ -45,7 +45,13 @@ def tune(  # noqa: PLR0913 - one option per knob of the issue
         None, "--study", help="Study name (default: <config>-<VARIANT>-<hash of the settings>)."
     ),
     pruner: str = typer.Option("median", "--pruner", help="median | none (prunes between draws)."),
-    jobs: int | None = typer.Option(None, "--jobs", "-j", min=1, help="Local worker processes (default 1)."),
+    jobs: int | None = typer.Option(
+        None,
+        "--jobs",
+        "-j",
+        min=1,
+        help="Trials at once: local worker processes (default 1), or on Dask (default: its threads).",
+    ),
     scheduler: str | None = typer.Option(
         None, "--scheduler", help="Run the trials on a Dask cluster: tcp://HOST:8786."
     ),
@@ -66,8 +72,6 @@ def tune(  # noqa: PLR0913 - one option per knob of the issue
 
     if variant is not None and variants is not None:
         raise fail("--variant and --variants: choose one")
-    if scheduler is not None and jobs is not None:
-        raise fail("--jobs is for local workers; a Dask cluster has its own")
     if pruner not in ("median", "none"):
         raise fail(f"--pruner: expected median or none, got {pruner!r}")
     if fmt not in ("table", "markdown", "csv", "json"):
@@ -200,7 +204,7 @@ def _tune_one(  # noqa: PLR0913
         typer.echo(f"  {variant} trial {t.number}: {value}{'  (' + why + ')' if why else ''}", err=True)
 
     try:
-        outcome = run_study(spec, jobs=jobs or 1, scheduler=scheduler, on_trial=on_trial)
+        outcome = run_study(spec, jobs=jobs, scheduler=scheduler, on_trial=on_trial)
     except ConfigError as exc:
         raise fail(str(exc)) from None
     st = outcome.study

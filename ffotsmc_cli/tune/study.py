@@ -233,20 +233,34 @@ def _execute(tasks: Sequence[Task], jobs: int, scheduler: str | None, stop: Stop
     return rows
 
 
+def _cluster_threads(scheduler: str) -> int:
+    from distributed import Client
+
+    try:
+        with Client(scheduler, timeout="10s") as client:
+            return max(1, sum(client.nthreads().values()))
+    except (OSError, TimeoutError) as exc:
+        raise ConfigError(f"--scheduler: cannot reach the Dask scheduler at {scheduler}: {exc}") from None
+
+
 OnTrial = Callable[[Any, str], None]
 
 
 def run_study(
     spec: TuneSpec,
     *,
-    jobs: int = 1,
+    jobs: int | None = 1,
     scheduler: str | None = None,
     on_trial: OnTrial | None = None,
 ) -> TuneOutcome:
-    """Run trials until ``spec.trials`` have an outcome (module docstring)."""
+    """Run trials until ``spec.trials`` have an outcome (module docstring). ``jobs``:
+    trials at once (on Dask, by default, one per worker thread of the cluster)."""
     from optuna.trial import TrialState
 
     study = open_study(spec)
+    if scheduler and jobs is None:
+        jobs = _cluster_threads(scheduler)
+    jobs = max(1, jobs or 1)
     outcome = TuneOutcome(study, already_done=counted(study))
     if not study.trials:
         point = base_point(spec)
@@ -259,7 +273,7 @@ def run_study(
     try:
         with Stop() as stop, _Heartbeat(storage) as beat:
             while counted(study) < spec.trials and not stop.requested:
-                n = min(max(1, jobs), spec.trials - counted(study))
+                n = min(jobs, spec.trials - counted(study))
                 with warnings.catch_warnings():  # "heartbeat is meant for optimize": we beat it here
                     warnings.simplefilter("ignore", UserWarning)
                     batch = [study.ask() for _ in range(n)]
