@@ -66,6 +66,14 @@ def _relocate_paths(node: Any, src: Path, dst: Path, top: bool = True) -> Any:
     return node
 
 
+def _shown(path: Path) -> str:
+    """A path as the user would type it: relative to the working directory when inside it."""
+    try:
+        return str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
 def best_config_text(spec: TuneSpec, study: Any, out: Path) -> str:
     """The ready-to-run TOML of the best trial (module docstring)."""
     best = best_trial(study, spec.trials)
@@ -75,12 +83,17 @@ def best_config_text(spec: TuneSpec, study: Any, out: Path) -> str:
     data = apply_overrides(read_document(spec.base)[0], [*spec.fixed, *tuned])
     data["name"] = f"{data.get('name', 'tuned')}-{spec.variant.lower()}-tuned"
     data.setdefault("controller", {})["variant"] = spec.variant
+    first = str(data.get("description", "")).strip().splitlines()[:1]
+    data["description"] = (
+        f"{spec.variant} tuned by `ffotsmc tune` ({spec.trials} trials, seed {spec.seed}) on: "
+        + (first[0] if first else str(spec.base))
+    )
     data = _relocate_paths(data, spec.base.parent, out.parent)
     c = counts(study, spec.trials)
     mae = best.user_attrs.get("mae", {})
     lines = [
         f"# Tuned by `ffotsmc tune` for {spec.variant}: Optuna TPE sampler, seed {spec.seed}.",
-        f"#   base config: {spec.base}",
+        f"#   base config: {_shown(spec.base)}",
         *(f"#   --set {o}" for o in spec.fixed),
         "#   space: " + "; ".join(p.describe() for p in spec.params),
         f"#   objective: {spec.objective.describe()}",
