@@ -183,3 +183,18 @@ def test_robust_tuning_on_dask_equals_the_same_tuning_in_process(tmp_path: Path)
     assert [t.params for t in a] == [t.params for t in b]
     assert [t.value for t in a] == [t.value for t in b] and all(t.value is not None for t in a)
     assert all(len(t.user_attrs["scores"]) == 3 for t in a)
+
+
+def test_the_example_space_file_and_the_default_space_check_against_the_fig3_config() -> None:
+    from ffotsmc_cli.config.experiment import read_document
+    from ffotsmc_cli.tune.space import check_space, default_space, load_space
+
+    from conftest import ROOT
+
+    example = load_space(ROOT / "docs" / "spaces" / "siso-gains.toml")
+    assert [p.key for p in example][-1] == "observer.eps" and example[4].scale
+    check_space(example, PAPER_FIG3, [], "FFOTSMCSPO")
+    default = default_space(read_document(PAPER_FIG3)[0]["controller"])
+    assert [(p.key, p.low, p.high, p.log, p.scale) for p in default] == [
+        (f"controller.{k}", 0.1, 10.0, True, True) for k in ("lambda1", "eta", "k1", "k2", "k3")
+    ]
