@@ -21,7 +21,6 @@ low <= 0 is one :class:`ConfigError` line.
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -97,15 +96,13 @@ def parse_space(table: Any, source: str) -> list[Param]:
 
 def load_space(path: str | Path) -> list[Param]:
     """A space file (its ``[tune.space]`` table)."""
+    from ffotsmc_cli.config.experiment import read_document
+
     p = Path(path)
     try:
-        doc = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"--space: {p}: file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"--space: {p}: cannot read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"--space: {p}: not valid TOML: {exc}") from None
+        doc = read_document(p)[0]
+    except ConfigError as exc:
+        raise ConfigError(f"--space: {exc}") from None
     extra = sorted(set(doc) - {"tune"})
     if extra:
         raise ConfigError(f"{p}: {extra[0]}: unknown key (a space file holds a [tune.space] table)")
