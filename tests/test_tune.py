@@ -198,3 +198,39 @@ def test_the_example_space_file_and_the_default_space_check_against_the_fig3_con
     assert [(p.key, p.low, p.high, p.log, p.scale) for p in default] == [
         (f"controller.{k}", 0.1, 10.0, True, True) for k in ("lambda1", "eta", "k1", "k2", "k3")
     ]
+
+
+def test_hopeless_trials_are_pruned_between_draws_and_diverged_ones_fail(tmp_path: Path) -> None:
+    """The running mean over the draws goes to Optuna's MedianPruner after each draw;
+    a trial pruned after d draws ran only d; a run that diverges fails its trial."""
+    from ffotsmc_cli.config.overrides import Override
+    from ffotsmc_cli.tune.objective import Objective
+    from ffotsmc_cli.tune.space import Param
+    from ffotsmc_cli.tune.study import TuneSpec, open_study, run_study
+
+    draws = tuple((Override("plant.disturbance.amplitude", "=", a),) for a in (5.0, 10.0, 20.0, 40.0))
+    spec = TuneSpec(
+        PAPER_FIG3.resolve(), "SMCSPO",
+        [Param("controller.k1", 0.01, 1e6, log=True), Param("controller.eta", 1.0, 2000.0, log=True)],
+        [Override("run.duration_s", "=", 0.3)], Objective("mean", "mean", draws, "amplitudes"), 16, 0,
+        "prune", f"sqlite:///{tmp_path / 'p.db'}",
+    )  # fmt: skip
+    # trial 0: k1 = 1e6 overflows to inf within 0.3 s (the loop ends it "diverged")
+    open_study(spec).enqueue_trial({"controller.k1": 1e6, "controller.eta": 10.0})
+    out = run_study(spec)
+    trials = out.study.trials
+    pruned = [t for t in trials if t.state == optuna.trial.TrialState.PRUNED]
+    failed = [t for t in trials if t.state == optuna.trial.TrialState.FAIL]
+    assert pruned, [(t.state, t.user_attrs.get("reason")) for t in trials]
+    for t in pruned:
+        steps = sorted(t.intermediate_values)
+        assert steps == list(range(len(steps))) and len(steps) < len(draws)
+        assert t.user_attrs["reason"] == f"after {len(steps)} draws"
+        assert t.value == t.intermediate_values[steps[-1]]  # pruned at the running mean
+    assert failed[0].number == 0 and failed[0].value is None and not failed[0].intermediate_values
+    assert failed[0].user_attrs["reason"].startswith("draw 0: diverged: non-finite state or torque")
+    assert all(t.value is None and t.user_attrs["outcome"] == "failed" for t in failed)
+    done = [t for t in trials if t.state == optuna.trial.TrialState.COMPLETE]
+    assert all(len(t.user_attrs["scores"]) == len(draws) for t in done)
+    assert all(t.value == pytest.approx(sum(t.user_attrs["scores"]) / len(draws)) for t in done)
+    assert out.counts.get("pruned", 0) == len(pruned) and sum(out.counts.values()) == 16

@@ -30,9 +30,11 @@ not counted (they have no outcome).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
+import signal
 import threading
 import time
 import warnings
@@ -255,130 +257,123 @@ def run_study(
 ) -> TuneOutcome:
     """Run trials until ``spec.trials`` have an outcome (module docstring). ``jobs``:
     trials at once (on Dask, by default, one per worker thread of the cluster)."""
-    from optuna.trial import TrialState
-
     study = open_study(spec)
     if scheduler and jobs is None:
         jobs = _cluster_threads(scheduler)
-    jobs = max(1, jobs or 1)
     outcome = TuneOutcome(study, already_done=counted(study))
     if not study.trials:
         point = base_point(spec)
         if point is not None:  # trial 0: the config's own gains, scored like any other
             study.enqueue_trial(point, user_attrs={"origin": "config"})
-    storage = study._storage  # noqa: SLF001 - the heartbeat needs the storage the study uses
     started = time.monotonic()
-    name = f"tune-{spec.study_name}"
-    objective = spec.objective
     try:
-        with Stop() as stop, _Heartbeat(storage) as beat:
+        with Stop() as stop, _Heartbeat(study._storage) as beat:  # noqa: SLF001 - the storage it uses
+            tuner = _Tuner(spec, study, max(1, jobs or 1), scheduler, stop, beat, outcome, on_trial)
             while counted(study) < spec.trials and not stop.requested:
-                n = min(jobs, spec.trials - counted(study))
-                with warnings.catch_warnings():  # "heartbeat is meant for optimize": we beat it here
-                    warnings.simplefilter("ignore", UserWarning)
-                    batch = [study.ask() for _ in range(n)]
-                tuned: dict[int, list[Override]] = {}
-                for t in batch:
-                    beat.add(t._trial_id)  # noqa: SLF001
-                    tuned[t.number] = [
-                        p.override(t.suggest_float(p.key, p.low, p.high, log=p.log)) for p in spec.params
-                    ]
-                    t.set_user_attr("overrides", [str(o) for o in tuned[t.number]])
-                tasks = {
-                    t.number: objective.tasks(str(spec.base), spec.variant, spec.fixed, tuned[t.number], name)
-                    for t in batch
-                }
-                rows: dict[int, list[dict[str, Any]]] = {t.number: [] for t in batch}
-                active = {t.number: t for t in batch}
-                interrupted = False
-                for d in range(len(objective.draws)):
-                    todo = [
-                        Task(num, tk.variant, tk.seed, tk.base, tk.overrides, None, tk.sweep_name)
-                        for num in active
-                        for tk in [tasks[num][d]]
-                    ]
-                    got = {r["point"]: r for r in _execute(todo, jobs, scheduler, stop)}
-                    for num in list(active):
-                        r = got.get(num)
-                        if r is None or r["status"] == "interrupted":
-                            interrupted = True
-                            continue
-                        rows[num].append(r)
-                        trial = active[num]
-                        score, why = rows_score(rows[num], objective)
-                        if score is None:
-                            _finish(study, trial, rows[num], objective, TrialState.FAIL, "failed", why)
-                            outcome.counts["failed"] = outcome.counts.get("failed", 0) + 1
-                            del active[num]
-                        elif d < len(objective.draws) - 1:
-                            trial.report(score_mean(rows[num], objective), d)
-                            if trial.should_prune():
-                                _finish(
-                                    study,
-                                    trial,
-                                    rows[num],
-                                    objective,
-                                    TrialState.PRUNED,
-                                    "pruned",
-                                    f"after {d + 1} draws",
-                                )
-                                outcome.counts["pruned"] = outcome.counts.get("pruned", 0) + 1
-                                del active[num]
-                        if num not in active:
-                            beat.discard(trial._trial_id)  # noqa: SLF001
-                            outcome.ran += 1
-                            if on_trial:
-                                on_trial(study.trials[num], "")
-                    if interrupted or stop.requested:
-                        break
-                for num, trial in active.items():
-                    beat.discard(trial._trial_id)  # noqa: SLF001
-                    if interrupted or stop.requested or len(rows[num]) < len(objective.draws):
-                        trial.set_user_attr("outcome", "interrupted")
-                        study.tell(trial, state=TrialState.FAIL)
-                        continue
-                    score, _ = rows_score(rows[num], objective)
-                    _finish(study, trial, rows[num], objective, TrialState.COMPLETE, "completed", "", score)
-                    outcome.counts["completed"] = outcome.counts.get("completed", 0) + 1
-                    outcome.ran += 1
-                    if on_trial:
-                        on_trial(study.trials[num], "")
-                if interrupted and not stop.requested:
-                    stop.signal = 2  # a run caught SIGINT itself (in-process): stop as the user asked
+                tuner.run_batch(min(tuner.jobs, spec.trials - counted(study)))
             outcome.stopped_by = stop.signal
     finally:
         outcome.wall_s = time.monotonic() - started
     return outcome
 
 
+@dataclass
+class _Tuner:
+    """One batch of trials at a time: ask, run each draw of every live trial, tell."""
+
+    spec: TuneSpec
+    study: Any
+    jobs: int
+    scheduler: str | None
+    stop: Stop
+    beat: _Heartbeat
+    outcome: TuneOutcome
+    on_trial: OnTrial | None
+
+    def run_batch(self, n: int) -> None:
+        from optuna.trial import TrialState
+
+        spec, objective = self.spec, self.spec.objective
+        with warnings.catch_warnings():  # "heartbeat is meant for optimize": it is beaten here
+            warnings.simplefilter("ignore", UserWarning)
+            batch = [self.study.ask() for _ in range(n)]
+        tasks: dict[int, list[Task]] = {}
+        for t in batch:
+            self.beat.add(t._trial_id)  # noqa: SLF001
+            tuned = [p.override(t.suggest_float(p.key, p.low, p.high, log=p.log)) for p in spec.params]
+            t.set_user_attr("overrides", [str(o) for o in tuned])
+            tasks[t.number] = objective.tasks(
+                str(spec.base), spec.variant, spec.fixed, tuned, f"tune-{spec.study_name}"
+            )
+        rows: dict[int, list[dict[str, Any]]] = {t.number: [] for t in batch}
+        live = {t.number: t for t in batch}
+        interrupted = False
+        last = len(objective.draws) - 1
+        for d in range(last + 1):
+            # Task.point carries the trial number, so each row finds its trial.
+            todo = [dataclasses.replace(tasks[num][d], point=num) for num in live]
+            got = {r["point"]: r for r in _execute(todo, self.jobs, self.scheduler, self.stop)}
+            for num, trial in list(live.items()):
+                row = got.get(num)
+                if row is None or row["status"] == "interrupted":
+                    interrupted = True
+                    continue
+                rows[num].append(row)
+                score, why = rows_score(rows[num], objective)
+                if score is None:
+                    self._close(trial, rows[num], TrialState.FAIL, "failed", why)
+                    del live[num]
+                elif d < last:
+                    trial.report(score_mean(rows[num], objective), d)
+                    if trial.should_prune():
+                        self._close(trial, rows[num], TrialState.PRUNED, "pruned", f"after {d + 1} draws")
+                        del live[num]
+            if interrupted or self.stop.requested:
+                break
+        for num, trial in live.items():
+            if interrupted or self.stop.requested:
+                self.beat.discard(trial._trial_id)  # noqa: SLF001
+                trial.set_user_attr("outcome", "interrupted")  # not counted: run again on resume
+                self.study.tell(trial, state=TrialState.FAIL)
+            else:
+                score, _ = rows_score(rows[num], objective)
+                self._close(trial, rows[num], TrialState.COMPLETE, "completed", "", score)
+        if interrupted and not self.stop.requested:
+            self.stop.signal = signal.SIGINT  # a run in this process caught SIGINT itself
+
+    def _close(
+        self,
+        trial: Any,
+        rows: Sequence[dict[str, Any]],
+        state: Any,
+        outcome: str,
+        reason: str,
+        value: float | None = None,
+    ) -> None:
+        """Tell the trial's end, with its outcome, reason, MAE and wall time as user attributes."""
+        objective = self.spec.objective
+        trial.set_user_attr("outcome", outcome)
+        if reason:
+            trial.set_user_attr("reason", reason)
+        if rows and rows[0].get("mae"):
+            trial.set_user_attr("mae", rows[0]["mae"])  # draw 0 (the plain objective: the run)
+        trial.set_user_attr("wall_s", sum(float(r.get("wall_s") or 0.0) for r in rows))
+        if len(rows) > 1:
+            trial.set_user_attr("scores", [objective.score_row(r["mae"]) for r in rows if r.get("mae")])
+        if value is not None and not math.isfinite(value):
+            state, value = type(state).FAIL, None
+        if value is None:
+            self.study.tell(trial, state=state)
+        else:
+            self.study.tell(trial, value, state=state)
+        self.beat.discard(trial._trial_id)  # noqa: SLF001
+        self.outcome.ran += 1
+        self.outcome.counts[outcome] = self.outcome.counts.get(outcome, 0) + 1
+        if self.on_trial:
+            self.on_trial(self.study.trials[trial.number], "")
+
+
 def score_mean(rows: Sequence[dict[str, Any]], objective: Objective) -> float:
     """The running value the pruner sees: the mean of the draws' scores so far."""
     vals = [objective.score_row(r["mae"]) for r in rows]
     return float(sum(vals) / len(vals))
-
-
-def _finish(
-    study: Any,
-    trial: Any,
-    rows: Sequence[dict[str, Any]],
-    objective: Objective,
-    state: Any,
-    outcome: str,
-    reason: str,
-    value: float | None = None,
-) -> None:
-    first = rows[0] if rows else {}
-    trial.set_user_attr("outcome", outcome)
-    if reason:
-        trial.set_user_attr("reason", reason)
-    if first.get("mae"):
-        trial.set_user_attr("mae", first["mae"])  # draw 0 (the plain objective: the run)
-    trial.set_user_attr("wall_s", sum(float(r.get("wall_s") or 0.0) for r in rows))
-    if len(rows) > 1:
-        trial.set_user_attr("scores", [objective.score_row(r["mae"]) for r in rows if r.get("mae")])
-    if value is not None and not math.isfinite(value):
-        state, value = type(state).FAIL, None
-    if value is None:
-        study.tell(trial, state=state)
-    else:
-        study.tell(trial, value, state=state)
