@@ -16,6 +16,7 @@ import pytest
 from conftest import PAPER_FIG3, cli
 
 from ffotsmc_cli.logs import read_log
+from ffotsmc_cli.tune.study import trial_outcome
 
 SHORT = "run.duration_s=1.0"
 
@@ -29,7 +30,7 @@ def _counted(storage: Path, name: str) -> int:
         trials = _study(storage, name).get_trials(deepcopy=False)
     except Exception:  # noqa: BLE001 - the study is not created yet
         return 0
-    return sum(1 for t in trials if t.user_attrs.get("outcome") in ("completed", "failed", "pruned"))
+    return sum(1 for t in trials if trial_outcome(t) is not None)
 
 
 @pytest.fixture(scope="module")
@@ -114,12 +115,12 @@ def test_a_killed_tuning_resumes_from_its_sqlite_study(tmp_path: Path) -> None:
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     before = _study(db, "k").trials
-    done = [t for t in before if t.user_attrs.get("outcome")]
+    done = [t for t in before if trial_outcome(t) is not None]
     assert 3 <= len(done) < 16
     r = cli(*args, check_rc=0)
     assert f"{len(done)} were already done" in r.stdout
     after = _study(db, "k").trials
-    assert sum(1 for t in after if t.user_attrs.get("outcome") == "completed") == 16
+    assert sum(1 for t in after if trial_outcome(t) == "completed") == 16
     for a, b in zip(done, after, strict=False):  # the finished trials are kept as they were
         assert (a.number, a.params, a.value) == (b.number, b.params, b.value)
     assert (tmp_path / "k.toml").exists()

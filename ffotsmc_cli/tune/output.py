@@ -20,7 +20,7 @@ import tomli_w
 
 from ffotsmc_cli.config.experiment import read_document
 from ffotsmc_cli.config.overrides import apply_overrides
-from ffotsmc_cli.tune.study import COUNTED, TuneSpec
+from ffotsmc_cli.tune.study import TuneSpec, trial_outcome
 
 
 def open_new(path: Path, force: bool, binary: bool = False) -> Any:
@@ -33,20 +33,20 @@ def open_new(path: Path, force: bool, binary: bool = False) -> Any:
 def budget_trials(study: Any, budget: int) -> list[Any]:
     """The first ``budget`` trials with an outcome: a study run on with a larger
     --trials before holds more, and a fair comparison looks at the same number."""
-    done = [t for t in study.get_trials(deepcopy=False) if t.user_attrs.get("outcome") in COUNTED]
+    done = [t for t in study.get_trials(deepcopy=False) if trial_outcome(t) is not None]
     return sorted(done, key=lambda t: t.number)[:budget]
 
 
 def best_trial(study: Any, budget: int) -> Any | None:
     """The best completed trial within the budget (None if none completed)."""
-    done = [t for t in budget_trials(study, budget) if t.user_attrs.get("outcome") == "completed"]
+    done = [t for t in budget_trials(study, budget) if trial_outcome(t) == "completed"]
     return min(done, key=lambda t: (t.value, t.number)) if done else None
 
 
 def counts(study: Any, budget: int) -> dict[str, int]:
     out: dict[str, int] = {}
     for t in budget_trials(study, budget):
-        o = t.user_attrs["outcome"]
+        o = str(trial_outcome(t))
         out[o] = out.get(o, 0) + 1
     return out
 
@@ -108,7 +108,7 @@ def best_config_text(spec: TuneSpec, study: Any, out: Path) -> str:
 
 def best_trials_table(spec: TuneSpec, study: Any, n: int = 5) -> str:
     """The ``n`` best completed trials: number, value, and each parameter."""
-    done = [t for t in budget_trials(study, spec.trials) if t.user_attrs.get("outcome") == "completed"]
+    done = [t for t in budget_trials(study, spec.trials) if trial_outcome(t) == "completed"]
     done.sort(key=lambda t: t.value)
     keys = [p.key for p in spec.params]
     head = ["trial", "value", *(f"{p.key} (x)" if p.scale else p.key for p in spec.params)]

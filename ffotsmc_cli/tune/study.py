@@ -97,8 +97,20 @@ class TuneOutcome:
     stopped_by: int | None = None
 
 
+#: The state a trial must be in for its outcome to hold (a tuning killed between
+#: recording the outcome and telling the state leaves a RUNNING trial, later failed
+#: as stale: it has no result).
+_STATE_OF = {"completed": "COMPLETE", "failed": "FAIL", "pruned": "PRUNED"}
+
+
+def trial_outcome(trial: Any) -> str | None:
+    """The trial's outcome if it counts against the budget (see COUNTED), else None."""
+    o = trial.user_attrs.get("outcome")
+    return o if o in COUNTED and trial.state.name == _STATE_OF[o] else None
+
+
 def counted(study: Any) -> int:
-    return sum(1 for t in study.get_trials(deepcopy=False) if t.user_attrs.get("outcome") in COUNTED)
+    return sum(1 for t in study.get_trials(deepcopy=False) if trial_outcome(t) is not None)
 
 
 def default_storage(log_dir: str, config_name: str) -> str:
