@@ -178,7 +178,9 @@ def _run_loaded(path, exp, text, variant, log, quiet, dry_run, gui, force, live_
 
 @app.command()
 def compare(
-    inputs: list[str] = typer.Argument(..., help="One experiment config, or finished .mcap logs."),
+    inputs: list[str] = typer.Argument(
+        ..., help="One experiment config, several (one column each, by variant), or finished .mcap logs."
+    ),
     variants: str = typer.Option("all", "--variants", help="'all' or a comma list (configs only)."),
     fmt: str = typer.Option("table", "--format", help="table | markdown | csv | json"),
     out: Path | None = typer.Option(None, "--out", help="Write the table to this file."),
@@ -198,7 +200,7 @@ def compare(
     web_port: int = _view.LIVE_WEB_PORT,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress on stderr."),
 ) -> None:
-    """MAE table (eq. (37)) of several variants on one config, or of finished logs."""
+    """MAE table (eq. (37)) of several variants on one config, of several configs, or of finished logs."""
     from ffotsmc_cli.analysis.mae import candidate_from_result, comparison_table, render, table_from_logs
     from ffotsmc_cli.config import ConfigError
     from ffotsmc_cli.logs import LogError
@@ -207,7 +209,7 @@ def compare(
         raise _fail(f"--format: expected table, markdown, csv or json, got {fmt!r}")
     logs = [i for i in inputs if i.endswith(".mcap")]
     if logs and len(logs) != len(inputs):
-        raise _fail("compare takes either one config or .mcap logs, not both")
+        raise _fail("compare takes configs or .mcap logs, not both")
     if logs and sets:
         raise _fail("--set: only for a config; a finished log cannot be changed")
     if logs:
@@ -219,25 +221,34 @@ def compare(
             raise _fail(str(exc)) from None
         log_paths = logs
     else:
-        if len(inputs) != 1:
-            raise _fail("compare takes one config (with --variants) or several .mcap logs")
         from ffotsmc_cli.run.compare import run_variants
 
-        path, exp, text = _load(inputs[0], sets)
-        names = _variants_arg(variants)
         live = _view.live_setup(spawn, connect, serve, save, view_rate, grpc_port, web_port)
         show = False if quiet else None  # None: progress when stderr is a terminal
+        if len(inputs) == 1:
+            path, exp, text = _load(inputs[0], sets)
+            names = _variants_arg(variants)
+        else:  # several configs (e.g. tuned ones): each runs with its own controller.variant
+            if live.active:
+                raise _fail("the live view watches the variants of one config, not several configs")
+            loaded = [_load(i, sets) for i in inputs]
+            path, exp = loaded[0][0], loaded[0][1]
         try:
-            done = live.call(
-                run_variants,
-                exp,
-                text,
-                names,
-                log_dir=log_dir,
-                jobs=jobs,
-                config_label=str(path),
-                progress=show,
-            )
+            if len(inputs) == 1:
+                done = live.call(
+                    run_variants,
+                    exp,
+                    text,
+                    names,
+                    log_dir=log_dir,
+                    jobs=jobs,
+                    config_label=str(path),
+                    progress=show,
+                )
+            else:
+                from ffotsmc_cli.tune.compare import run_configs
+
+                done = run_configs(loaded, log_dir=log_dir, jobs=jobs, progress=show)
         except ConfigError as exc:
             raise _fail(_with_path(path, exc)) from None
         except OSError as exc:
@@ -353,10 +364,10 @@ def _main(
 
 
 def _register_commands() -> None:
-    """Commands that live in modules of their own: identify, emulate, info, replay, export, sweep."""
-    from ffotsmc_cli.cli import emulate, export, identify, sweep, view
+    """Commands that live in modules of their own: identify, emulate, info, replay, export, sweep, tune."""
+    from ffotsmc_cli.cli import emulate, export, identify, sweep, tune, view
 
-    for module in (identify, emulate, view, export, sweep):
+    for module in (identify, emulate, view, export, sweep, tune):
         module.register(app)
     for command in app.registered_commands:
         _plain_metavars(command.callback)

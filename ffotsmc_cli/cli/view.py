@@ -179,6 +179,11 @@ class LiveSetup:
     def __init__(self, spec, server) -> None:  # noqa: ANN001
         self.spec, self.server = spec, server
 
+    @property
+    def active(self) -> bool:
+        """Whether any live-view option was given."""
+        return self.spec is not None or self.server is not None
+
     def serve_until_stopped(self) -> None:
         """With --serve: keep the web viewer up for the finished run until Ctrl-C."""
         if self.server is not None:

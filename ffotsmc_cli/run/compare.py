@@ -195,12 +195,20 @@ def run_variants(
         i += 1
     tasks = [(exp, config_text, v, folder / f"{v}.mcap", config_label, view) for v in variants]
     jobs = max(1, jobs or min(len(tasks), os.cpu_count() or 1))
-    wall = plant_class(exp.plant.type).clock == "wall"
+    return run_tasks(tasks, jobs=jobs, progress=progress)
+
+
+def run_tasks(tasks: list[tuple], *, jobs: int, progress: bool | None = None) -> Comparison:
+    """Run prepared tasks ``(exp, config_text, variant, log_path, label, view)`` with the
+    guarantees of the module docstring; one after the other when any task's plant runs
+    on the wall clock (one arm) or ``jobs = 1``. Also ``compare`` of several configs
+    (``tune/compare.py``), where every task has its own experiment."""
+    wall = any(plant_class(t[0].plant.type).clock == "wall" for t in tasks)
     bar = _Progress(sys.stderr.isatty() if progress is None else progress, len(tasks))
     try:
         if wall or jobs <= 1 or len(tasks) == 1 or "fork" not in mp.get_all_start_methods():
             return _serial(tasks, bar.update)
-        return _parallel(exp, tasks, jobs, bar.update)
+        return _parallel(tasks, jobs, bar.update)
     finally:
         bar.close()
 
@@ -225,9 +233,7 @@ def _serial(tasks: list[tuple], update: Callable[[int, list[str]], None]) -> Com
     return out
 
 
-def _parallel(
-    exp: C.Experiment, tasks: list[tuple], jobs: int, update: Callable[[int, list[str]], None]
-) -> Comparison:
+def _parallel(tasks: list[tuple], jobs: int, update: Callable[[int, list[str]], None]) -> Comparison:
     ctx = mp.get_context("fork")
     parent = os.getpid()
     out = Comparison()
@@ -256,13 +262,13 @@ def _parallel(
             status = (
                 "interrupted" if stop.requested and payload.startswith("KeyboardInterrupt") else "crashed"
             )
-            by_variant[v] = _failed(exp, v, path, status, payload)
+            by_variant[v] = _failed(task[0], v, path, status, payload)
         else:
             code = proc.exitcode
             how = f"killed by {signal.Signals(-code).name}" if code and code < 0 else f"exit code {code}"
             # Killed by the stop (before its run had a stop flag, or after the grace time).
             status = "interrupted" if stop.requested else "crashed"
-            by_variant[v] = _failed(exp, v, path, status, f"worker process died ({how})")
+            by_variant[v] = _failed(task[0], v, path, status, f"worker process died ({how})")
 
     with StopFlag() as stop:
         while pending or running:
