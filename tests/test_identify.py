@@ -201,3 +201,15 @@ def test_identify_on_the_can_path_matches_the_lockstep_identification(tmp_path):
     log = read_log(logs[0])
     assert log.status == "completed" and log.samples == round(13.5 / 0.002)
     assert log.config_text == text
+
+
+def test_a_friction_dominated_fit_is_flagged_and_one_joint_reports_no_coupling() -> None:
+    """Issue 9: on eq. (36) with c = 2400, 5 s of excitation give R^2 = 1.0000 with Mo
+    30 % off (8.69 against the true 6.7): the inertial torque is 3 % of the signal, so
+    R^2 measures the viscous fit. The tool must say so, and a single joint has no
+    inertial coupling to report."""
+    from conftest import cli
+
+    r = cli("identify", "siso/paper-fig3", "--duration", "5", "-q", check_rc=0)
+    assert "the inertia explains only" in r.stdout + r.stderr
+    assert "strongest inertial coupling" not in r.stdout

@@ -83,6 +83,11 @@ def joint_frequencies(j: int, n: int) -> list[float]:
     return [(2 * (slots * i + j) + 3) * FREQUENCY_STEP_HZ for i in range(SINES_PER_JOINT)]
 
 
+#: Below this share of the torque explained by the inertial term, Mo is reported as
+#: poorly determined (``JointFit.inertial_share``).
+INERTIAL_SHARE_MIN = 0.1
+
+
 @dataclass
 class JointFit:
     """Least-squares result of one joint (units: kg m^2, N m s/rad, N m)."""
@@ -95,6 +100,10 @@ class JointFit:
     samples: int
     #: The identified row of the inertia matrix at the pose (M_j1 ... M_jn).
     inertia_row: list[float] = field(default_factory=list)
+    #: Standard deviation of the fitted inertial torque over that of the whole torque:
+    #: how much of the signal Mo explains. A small share leaves Mo poorly determined
+    #: however close R^2 is to 1 (friction then carries the fit).
+    inertial_share: float = 1.0
 
 
 @dataclass
@@ -125,13 +134,18 @@ class Identification:
         mo = ", ".join(_fmt(f.Mo) for f in self.fits)
         co = ", ".join(_fmt(f.Co) for f in self.fits)
         pose = ", ".join(f"{math.degrees(v):.2f}" for v in self.pose)
-        rho, j, k = self.coupling
         lines = [
             f"# Identified by `ffotsmc identify{' ' + source if source else ''}` (eq. (2), least squares):",
             f"# pose [{pose}] deg, {self.duration_s:g} s of excitation, "
             f"measurement delay {self.delay_samples} sample(s);",
             "# R^2 per joint: " + ", ".join(f"{f.r2:.4f}" for f in self.fits),
-            f"# strongest inertial coupling: joints {j} and {k}, |M{j}{k}|/sqrt(M{j}{j} M{k}{k}) = {rho:.2f}",
+        ]
+        if len(self.fits) > 1:  # one joint has no coupling to report
+            rho, j, k = self.coupling
+            lines.append(
+                f"# strongest inertial coupling: joints {j} and {k}, |M{j}{k}|/sqrt(M{j}{j} M{k}{k}) = {rho:.2f}"
+            )
+        lines += [
             "[controller]",
             f"Mo = [{mo}]",
             f"Co = [{co}]",
@@ -332,6 +346,8 @@ def fit(
         res = y - A @ theta
         ss_tot = float(np.sum((y - y.mean()) ** 2))
         r2 = 1.0 - float(np.sum(res**2)) / ss_tot if ss_tot > 0 else 0.0
+        inertial = A[:, :n] @ theta[:n]
+        share = float(np.std(inertial) / np.std(y)) if np.std(y) > 0 else 0.0
         fits.append(
             JointFit(
                 Mo=float(theta[j]),
@@ -341,6 +357,7 @@ def fit(
                 residual_rms=float(np.sqrt(np.mean(res**2))),
                 samples=hi - lo,
                 inertia_row=[float(v) for v in theta[:n]],
+                inertial_share=share,
             )
         )
     return fits
@@ -483,6 +500,12 @@ def _fitted(data, pose, amp, duration_s, delay, h, weight, names, notes) -> Iden
             )
         elif f.r2 < 0.9:
             notes.append(f"joint {j + 1}: poor fit (R^2 = {f.r2:.3f})")
+        elif f.inertial_share < INERTIAL_SHARE_MIN:
+            notes.append(
+                f"joint {j + 1}: the inertia explains only {100 * f.inertial_share:.1f} % of the torque "
+                f"(friction carries the fit, R^2 = {f.r2:.4f} says nothing about Mo); Mo = {f.Mo:.4g} is "
+                "poorly determined: excite faster (--bandwidth-hz) or with more amplitude"
+            )
     return Identification(
         pose=pose,
         amplitude=amp,
