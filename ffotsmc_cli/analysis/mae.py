@@ -33,29 +33,8 @@ def mae_deg_mm(
     ``errors`` is (samples, n_joints) in rad (revolute) or m (prismatic);
     ``ee_errors`` is (samples, 3) in m. Rows with no samples are NaN.
     """
-    out: dict[str, float] = {}
-    n = errors.shape[1] if errors.ndim == 2 else 0
     with np.errstate(all="ignore"):  # inf or NaN errors give an inf or NaN row ("failed")
-        return _mae_rows(out, n, errors, revolute, ee_errors)
-
-
-def _mae_rows(
-    out: dict[str, float],
-    n: int,
-    errors: NDArray[np.float64],
-    revolute: Sequence[bool],
-    ee_errors: NDArray[np.float64] | None,
-) -> dict[str, float]:
-    for j in range(n):
-        scale = math.degrees(1.0) if revolute[j] else 1000.0
-        col = errors[:, j]
-        out[f"joint{j + 1}"] = float(np.mean(np.abs(col)) * scale) if col.size else math.nan
-    if ee_errors is not None:
-        for i, axis in enumerate(CARTESIAN_ROWS):
-            col = ee_errors[:, i]
-            col = col[np.isfinite(col)]
-            out[axis] = float(np.mean(np.abs(col)) * 1000.0) if col.size else math.nan
-    return out
+        return _per_row(np.mean, errors, revolute, ee_errors)
 
 
 def peak_deg_mm(
@@ -64,17 +43,28 @@ def peak_deg_mm(
     ee_errors: NDArray[np.float64] | None = None,
 ) -> dict[str, float]:
     """The largest |e(k)| per row, in the units of :func:`mae_deg_mm` (NaN for no samples)."""
+    with np.errstate(all="ignore"):
+        return _per_row(np.max, errors, revolute, ee_errors)
+
+
+def _per_row(
+    reduce: Any,
+    errors: NDArray[np.float64],
+    revolute: Sequence[bool],
+    ee_errors: NDArray[np.float64] | None,
+) -> dict[str, float]:
+    """``reduce(|e|)`` per joint (deg or mm) and per Cartesian axis (mm, finite samples)."""
     out: dict[str, float] = {}
     n = errors.shape[1] if errors.ndim == 2 else 0
     for j in range(n):
         scale = math.degrees(1.0) if revolute[j] else 1000.0
         col = errors[:, j]
-        out[f"joint{j + 1}"] = float(np.max(np.abs(col)) * scale) if col.size else math.nan
+        out[f"joint{j + 1}"] = float(reduce(np.abs(col)) * scale) if col.size else math.nan
     if ee_errors is not None:
         for i, axis in enumerate(CARTESIAN_ROWS):
             col = ee_errors[:, i]
             col = col[np.isfinite(col)]
-            out[axis] = float(np.max(np.abs(col)) * 1000.0) if col.size else math.nan
+            out[axis] = float(reduce(np.abs(col)) * 1000.0) if col.size else math.nan
     return out
 
 
