@@ -360,3 +360,9 @@ def test_run_never_overwrites_a_log_without_force(tmp_path, fig3_text):
     assert log.read_bytes() == before
     cli("run", str(cfg), "--log", str(log), "-q", "--force", check_rc=0)
     assert read_log(log).status == "completed"
+
+
+def test_log_that_is_a_folder_is_one_line(tmp_path) -> None:  # noqa: ANN001
+    """Issue 9: `--log DIR` named the folder as an existing file (or exited 1)."""
+    r = cli("run", "siso/paper-fig3", "--log", str(tmp_path), "-q", check_rc=2)
+    assert r.stderr.count("\n") == 1 and "is a folder" in r.stderr

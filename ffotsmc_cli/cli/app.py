@@ -86,6 +86,8 @@ def run(
     import shutil
     import tempfile
 
+    if log is not None and log.is_dir():
+        raise _fail(f"--log: {log} is a folder; give the log file's name (e.g. {log / 'run.mcap'})")
     inputs_dir = None
     if from_log is not None:
         if config is not None:
