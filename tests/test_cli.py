@@ -366,3 +366,13 @@ def test_log_that_is_a_folder_is_one_line(tmp_path) -> None:  # noqa: ANN001
     """Issue 9: `--log DIR` named the folder as an existing file (or exited 1)."""
     r = cli("run", "siso/paper-fig3", "--log", str(tmp_path), "-q", check_rc=2)
     assert r.stderr.count("\n") == 1 and "is a folder" in r.stderr
+
+
+def test_a_garbage_urdf_is_one_line_and_nothing_on_stdout(tmp_path) -> None:  # noqa: ANN001
+    """Issue 9: PyBullet's parser printed its own error on stdout before ours."""
+    (tmp_path / "g.urdf").write_text("garbage")
+    text = (ROOT / "configs" / "sim-iiwa" / "assembly.toml").read_text()
+    cfg = write_config(tmp_path, text.replace('type = "pybullet"', 'type = "pybullet"\nurdf = "g.urdf"', 1))
+    r = cli("validate", str(cfg), check_rc=2)
+    assert r.stderr.count("\n") == 1 and "cannot load" in r.stderr
+    assert "Error" not in r.stdout

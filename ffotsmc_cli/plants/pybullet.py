@@ -55,6 +55,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -88,9 +89,27 @@ def _import_pybullet():  # noqa: ANN202
 p = _import_pybullet()
 
 
+@contextlib.contextmanager
+def _c_stdout_silenced():  # noqa: ANN202
+    """PyBullet's URDF parser prints its errors with C printf on fd 1, before the
+    exception that says the same; the user gets our one line instead."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def _load(client: int, urdf: str) -> int:
     try:
-        return p.loadURDF(urdf, useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client)
+        with _c_stdout_silenced():
+            return p.loadURDF(
+                urdf, useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client
+            )
     except p.error as exc:
         raise ConfigError(f"plant.urdf: PyBullet cannot load {urdf}: {exc}") from None
 

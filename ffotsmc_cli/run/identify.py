@@ -143,7 +143,8 @@ class Identification:
         if len(self.fits) > 1:  # one joint has no coupling to report
             rho, j, k = self.coupling
             lines.append(
-                f"# strongest inertial coupling: joints {j} and {k}, |M{j}{k}|/sqrt(M{j}{j} M{k}{k}) = {rho:.2f}"
+                f"# strongest inertial coupling: joints {j} and {k}, "
+                f"|M{j}{k}|/sqrt(M{j}{j} M{k}{k}) = {rho:.2f}"
             )
         lines += [
             "[controller]",
