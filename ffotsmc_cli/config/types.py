@@ -20,35 +20,18 @@ MAX_CSV_BYTES = 256 * 1024 * 1024
 
 
 def read_regular_text(path: Path, what: str, limit: int) -> str:
-    """The text of a regular file of at most ``limit`` bytes, or one ConfigError line.
+    """The text of a regular file of at most ``limit`` bytes, or one ConfigError line
+    (a FIFO, device or socket is refused before it is read: ``files.open_regular``)."""
+    from ffotsmc_cli.files import open_regular
 
-    A FIFO, device (``/dev/zero``) or socket is refused before it is opened for
-    reading (``O_NONBLOCK`` guards the race with a swap for a FIFO), so nothing
-    waits or reads without end.
-    """
-    import os
-    import stat
-
-    try:
-        st = os.stat(path)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: {what} file not found") from None
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read {what}: {exc.strerror or exc}") from None
-    if stat.S_ISDIR(st.st_mode):
-        raise ConfigError(f"{path}: is a directory, not a {what} file")
-    if not stat.S_ISREG(st.st_mode):
-        raise ConfigError(f"{path}: not a regular file (a device, FIFO or socket), not a {what} file")
-    if st.st_size > limit:
-        raise ConfigError(f"{path}: {what} file of {st.st_size} bytes; at most {limit} bytes are read")
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
-        with open(fd, "rb") as fh:
-            if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
-                raise ConfigError(f"{path}: not a regular file (a device, FIFO or socket), not a {what} file")
+    fh, size = open_regular(path, what, ConfigError, open_failed=f"cannot read {what}")
+    with fh:
+        if size > limit:
+            raise ConfigError(f"{path}: {what} file of {size} bytes; at most {limit} bytes are read")
+        try:
             raw = fh.read(limit + 1)
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read {what}: {exc.strerror or exc}") from None
+        except OSError as exc:
+            raise ConfigError(f"{path}: cannot read {what}: {exc.strerror or exc}") from None
     if len(raw) > limit:
         raise ConfigError(f"{path}: {what} file grew beyond {limit} bytes while being read")
     try:

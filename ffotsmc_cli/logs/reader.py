@@ -59,9 +59,7 @@ import io
 import json
 import math
 import mmap
-import os
 import re
-import stat
 import struct
 import zlib
 from dataclasses import dataclass, field
@@ -72,6 +70,7 @@ import lz4.frame
 import numpy as np
 from numpy.typing import NDArray
 
+from ffotsmc_cli.files import open_regular
 from ffotsmc_cli.logs.schema import (
     CDR_LE_HEADER,
     CONFIG_ATTACHMENT,
@@ -586,26 +585,9 @@ def read_log(path: str | Path) -> RunLog:
     (``damaged``, ``missing``).
     """
     p = Path(path)
-    try:
-        st = os.stat(p)
-    except FileNotFoundError:
-        raise LogError(f"{p}: log file not found") from None
-    except OSError as exc:
-        raise LogError(f"{p}: cannot open: {exc.strerror or exc}") from None
-    if stat.S_ISDIR(st.st_mode):
-        raise LogError(f"{p}: is a directory, not a log file")
-    if not stat.S_ISREG(st.st_mode):
-        raise LogError(f"{p}: not a regular file (a device, FIFO or socket), not a log file")
-    try:
-        # O_NONBLOCK: if the path was swapped for a FIFO since the stat, open does not wait.
-        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
-    except OSError as exc:
-        raise LogError(f"{p}: cannot open: {exc.strerror or exc}") from None
-    with open(fd, "rb") as fh:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise LogError(f"{p}: not a regular file (a device, FIFO or socket), not a log file")
-        size = st.st_size
+    fh, size = open_regular(p, "log", LogError)
+    with fh:
+        fd = fh.fileno()
         if size < len(MCAP_MAGIC) or fh.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
             raise LogError(f"{p}: not an MCAP file" + (" (empty)" if size == 0 else ""))
         scan = _Scan()
