@@ -66,16 +66,17 @@ class Comparison:
     not_run: list[str] = field(default_factory=list)
 
 
-def _die_with_parent(parent: int) -> None:
-    """SIGTERM to this process when ``parent`` exits: the kernel's PR_SET_PDEATHSIG on
+def die_with_parent(parent: int, sig: int = signal.SIGTERM) -> None:
+    """``sig`` to this process when ``parent`` exits: the kernel's PR_SET_PDEATHSIG on
     Linux, else a thread that watches the parent's pid (one of the two, never both:
-    a second SIGTERM while the run closes its log would cut the log short)."""
+    a second SIGTERM while the run closes its log would cut the log short). Also the
+    sweep's pool workers (``sweep/runner.py``), with SIGKILL."""
     armed = False
     with contextlib.suppress(OSError, AttributeError):
         libc = ctypes.CDLL(None, use_errno=True)
-        armed = libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0) == 0
+        armed = libc.prctl(_PR_SET_PDEATHSIG, sig, 0, 0, 0) == 0
     if os.getppid() != parent:  # died before prctl took effect
-        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), sig)
         return
     if armed:
         return
@@ -83,7 +84,7 @@ def _die_with_parent(parent: int) -> None:
     def watch() -> None:
         while os.getppid() == parent:
             time.sleep(0.5)
-        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), sig)
 
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
@@ -107,7 +108,7 @@ def _worker(conn: Connection, parent: int, task: tuple) -> None:
     # while its loop runs.
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _interrupt_once)
-    _die_with_parent(parent)
+    die_with_parent(parent)
     exp, text, variant, path, label, view = task
     try:
         msg: tuple = ("ok", _run(exp, text, variant, path, label, view))

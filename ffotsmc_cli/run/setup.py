@@ -189,6 +189,11 @@ class StopFlag:
     def _handler(self, signum: int, frame: object) -> None:
         self.requested = signal.Signals(signum).name
 
+    @property
+    def signum(self) -> int | None:
+        """The number of the signal that asked for the stop (None: none did)."""
+        return None if self.requested is None else int(signal.Signals[self.requested])
+
     def __enter__(self) -> StopFlag:
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):

@@ -17,7 +17,8 @@ from pathlib import Path
 
 from ffotsmc_cli import __version__
 from ffotsmc_cli.config.types import ConfigError
-from ffotsmc_cli.sweep.runner import Stop, Task, run_dask, run_local
+from ffotsmc_cli.run.setup import StopFlag
+from ffotsmc_cli.sweep.runner import Task, run_dask, run_local
 from ffotsmc_cli.sweep.spec import Sweep, check_sweep, load_sweep
 from ffotsmc_cli.sweep.store import ResultStore
 
@@ -142,12 +143,12 @@ def run_sweep(
         bar.advance(bad)
 
     try:
-        with Stop() as stop:
+        with StopFlag() as stop:
             if scheduler:
                 run_dask(tasks, scheduler, on_row, stop)
             else:
                 run_local(tasks, max(1, jobs or os.cpu_count() or 1), on_row, stop)
-            outcome.stopped_by = stop.signal
+            outcome.stopped_by = stop.signum
     finally:
         bar.close()
         store.close()

@@ -29,7 +29,6 @@ runs them again) and returns within a few seconds.
 from __future__ import annotations
 
 import contextlib
-import math
 import os
 import shutil
 import signal
@@ -43,6 +42,8 @@ from pathlib import Path
 from typing import Any
 
 from ffotsmc_cli.config.overrides import Override
+from ffotsmc_cli.run.compare import die_with_parent
+from ffotsmc_cli.run.setup import StopFlag
 
 #: How often a run is given to a (new) local worker before it is written as failed.
 ATTEMPTS = 3
@@ -125,34 +126,7 @@ def failed_row(task: Task, reason: str, attempts: int = 1) -> dict[str, Any]:
     }
 
 
-class Stop:
-    """SIGINT / SIGTERM while a sweep runs: remembered, handlers restored after."""
-
-    def __init__(self) -> None:
-        self.signal: int | None = None
-        self._old: dict[int, Any] = {}
-
-    def __enter__(self) -> Stop:
-        import threading
-
-        if threading.current_thread() is threading.main_thread():  # a library caller's thread: no handlers
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._handler)
-        return self
-
-    def _handler(self, signum: int, frame: object) -> None:
-        self.signal = signum
-
-    def __exit__(self, *exc: object) -> None:
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-
-    @property
-    def requested(self) -> bool:
-        return self.signal is not None
-
-
-def _worker_init() -> None:
+def _worker_init(parent: int) -> None:
     """In each local worker: die with the parent, and take SIGINT/SIGTERM only inside
     a run. Between runs both are ignored, so a stop can never raise in the pool's own
     code (which would leave the pool hanging); during a run the run's StopFlag takes
@@ -160,22 +134,13 @@ def _worker_init() -> None:
     asking until every run in flight has ended)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        PR_SET_PDEATHSIG = 1
-        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-    except (OSError, AttributeError):  # not Linux: workers end when their pipe closes
-        pass
-    if os.getppid() == 1:
-        os._exit(1)
+    die_with_parent(parent, signal.SIGKILL)  # SIGTERM is ignored here between runs
 
 
 OnRow = Callable[[dict[str, Any]], None]
 
 
-def run_local(tasks: Sequence[Task], jobs: int, on_row: OnRow, stop: Stop) -> None:
+def run_local(tasks: Sequence[Task], jobs: int, on_row: OnRow, stop: StopFlag) -> None:
     """Every task on a pool of ``jobs`` forked workers (module docstring)."""
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -193,7 +158,9 @@ def run_local(tasks: Sequence[Task], jobs: int, on_row: OnRow, stop: Stop) -> No
             pending.appendleft(t)
 
     while pending and not stop.requested:
-        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init)
+        pool = ProcessPoolExecutor(
+            max_workers=jobs, mp_context=ctx, initializer=_worker_init, initargs=(os.getpid(),)
+        )
         inflight: dict[Any, Task] = {}
         broken = False
         try:
@@ -259,7 +226,7 @@ def _interrupt_workers(pool: Any) -> None:
             os.kill(proc.pid, signal.SIGINT)
 
 
-def run_dask(tasks: Sequence[Task], scheduler: str, on_row: OnRow, stop: Stop) -> None:
+def run_dask(tasks: Sequence[Task], scheduler: str, on_row: OnRow, stop: StopFlag) -> None:
     """Every task on the Dask cluster at ``scheduler`` (module docstring)."""
     import uuid
 
@@ -292,9 +259,3 @@ def run_dask(tasks: Sequence[Task], scheduler: str, on_row: OnRow, stop: Stop) -
                 break
     finally:
         client.close()
-
-
-def eta_s(started: float, done: int, total: int) -> float:
-    if done == 0:
-        return math.nan
-    return (time.monotonic() - started) / done * (total - done)

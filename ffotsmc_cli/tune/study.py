@@ -34,7 +34,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import signal
 import threading
 import time
 import warnings
@@ -45,7 +44,8 @@ from typing import Any
 
 from ffotsmc_cli.config.overrides import Override
 from ffotsmc_cli.config.types import ConfigError
-from ffotsmc_cli.sweep.runner import Stop, Task, run_dask, run_local, run_task
+from ffotsmc_cli.run.setup import StopFlag
+from ffotsmc_cli.sweep.runner import Task, run_dask, run_local, run_task
 from ffotsmc_cli.tune.objective import Objective, rows_score
 from ffotsmc_cli.tune.space import Param
 
@@ -233,7 +233,7 @@ class _Heartbeat:
                     continue
 
 
-def _execute(tasks: Sequence[Task], jobs: int, scheduler: str | None, stop: Stop) -> list[dict[str, Any]]:
+def _execute(tasks: Sequence[Task], jobs: int, scheduler: str | None, stop: StopFlag) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     if scheduler:
         run_dask(tasks, scheduler, rows.append, stop)
@@ -279,11 +279,11 @@ def run_study(
             study.enqueue_trial(point, user_attrs={"origin": "config"})
     started = time.monotonic()
     try:
-        with Stop() as stop, _Heartbeat(study._storage) as beat:  # noqa: SLF001 - the storage it uses
+        with StopFlag() as stop, _Heartbeat(study._storage) as beat:  # noqa: SLF001 - the storage it uses
             tuner = _Tuner(spec, study, max(1, jobs or 1), scheduler, stop, beat, outcome, on_trial)
             while counted(study) < spec.trials and not stop.requested:
                 tuner.run_batch(min(tuner.jobs, spec.trials - counted(study)))
-            outcome.stopped_by = stop.signal
+            outcome.stopped_by = stop.signum
     finally:
         outcome.wall_s = time.monotonic() - started
     return outcome
@@ -297,7 +297,7 @@ class _Tuner:
     study: Any
     jobs: int
     scheduler: str | None
-    stop: Stop
+    stop: StopFlag
     beat: _Heartbeat
     outcome: TuneOutcome
     on_trial: OnTrial | None
@@ -351,7 +351,7 @@ class _Tuner:
                 score, _ = rows_score(rows[num], objective)
                 self._close(trial, rows[num], TrialState.COMPLETE, "completed", "", score)
         if interrupted and not self.stop.requested:
-            self.stop.signal = signal.SIGINT  # a run in this process caught SIGINT itself
+            self.stop.requested = "SIGINT"  # a run in this process caught SIGINT itself
 
     def _close(
         self,
