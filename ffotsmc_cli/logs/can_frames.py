@@ -29,32 +29,20 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
+from ffotsmc_cli.logs.schema import CDR_LE_HEADER, HEADER_MSGDEFS, MSGDEF_SEP
+
 #: Topic and schema of the frames.
 FRAMES_TOPIC = "/can/frames"
 FRAME_SCHEMA = "can_msgs/msg/Frame"
-FRAME_MSGDEF = """\
-std_msgs/Header header
-uint32 id
-bool is_rtr
-bool is_extended
-bool is_error
-uint8 dlc
-uint8[8] data
-================================================================================
-MSG: std_msgs/Header
-builtin_interfaces/Time stamp
-string frame_id
-================================================================================
-MSG: builtin_interfaces/Time
-int32 sec
-uint32 nanosec
-"""
+FRAME_MSGDEF = (
+    "std_msgs/Header header\nuint32 id\nbool is_rtr\nbool is_extended\nbool is_error\n"
+    "uint8 dlc\nuint8[8] data\n" + MSGDEF_SEP + HEADER_MSGDEFS
+)
 
 # CDR (little endian): encapsulation header, stamp (sec, nanosec), frame_id as
 # length 3 + "rx\0"/"tx\0", one pad byte to align the uint32 id, the three bools,
 # dlc, data[8]. Alignment counts from after the 4-byte encapsulation header.
 _FRAME = struct.Struct("<4siII3sxIBBBB8s")
-_CDR_LE = b"\x00\x01\x00\x00"
 _RX, _TX = b"rx\x00", b"tx\x00"
 #: Formats ``info --export-can`` writes, by suffix (python-can's writers).
 EXPORT_SUFFIXES = (".asc", ".blf")
@@ -66,7 +54,7 @@ def encode_frame(msg: Any) -> tuple[int, bytes]:
     sec, nsec = divmod(ts, 1_000_000_000)
     data = bytes(msg.data[:8]).ljust(8, b"\x00")
     return ts, _FRAME.pack(
-        _CDR_LE,
+        CDR_LE_HEADER,
         sec,
         nsec,
         3,
@@ -121,7 +109,7 @@ class FrameLog:
         # what is there now, leave the rest for the next call.
         batch = [frames.popleft() for _ in range(len(frames))] if isinstance(frames, deque) else frames
         add, seq, pack = self._add, self._seq, _FRAME.pack
-        rx, tx, cdr = _RX, _TX, _CDR_LE
+        rx, tx, cdr = _RX, _TX, CDR_LE_HEADER
         for msg in batch:
             ts = int(msg.timestamp * 1e9)
             data = msg.data

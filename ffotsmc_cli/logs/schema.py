@@ -201,32 +201,34 @@ STRING_SCHEMA = "std_msgs/msg/String"
 TF_SCHEMA = "tf2_msgs/msg/TFMessage"
 POINT_STAMPED_SCHEMA = "geometry_msgs/msg/PointStamped"
 
-_SEP = "\n" + "=" * 80 + "\n"
-_HEADER_DEFS = (
+#: The separator and the std_msgs/Header definitions of concatenated ros2msg schemas
+#: (also ``logs/can_frames.py``).
+MSGDEF_SEP = "\n" + "=" * 80 + "\n"
+HEADER_MSGDEFS = (
     "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n"
-    + _SEP
+    + MSGDEF_SEP
     + "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n"
 )
 STRING_MSGDEF = "string data\n"
 POINT_STAMPED_MSGDEF = (
     "std_msgs/Header header\ngeometry_msgs/Point point\n"
-    + _SEP
-    + _HEADER_DEFS
-    + _SEP
+    + MSGDEF_SEP
+    + HEADER_MSGDEFS
+    + MSGDEF_SEP
     + "MSG: geometry_msgs/Point\nfloat64 x\nfloat64 y\nfloat64 z\n"
 )
 TF_MSGDEF = (
     "geometry_msgs/TransformStamped[] transforms\n"
-    + _SEP
+    + MSGDEF_SEP
     + "MSG: geometry_msgs/TransformStamped\nstd_msgs/Header header\nstring child_frame_id\n"
     + "geometry_msgs/Transform transform\n"
-    + _SEP
-    + _HEADER_DEFS
-    + _SEP
+    + MSGDEF_SEP
+    + HEADER_MSGDEFS
+    + MSGDEF_SEP
     + "MSG: geometry_msgs/Transform\ngeometry_msgs/Vector3 translation\ngeometry_msgs/Quaternion rotation\n"
-    + _SEP
+    + MSGDEF_SEP
     + "MSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z\n"
-    + _SEP
+    + MSGDEF_SEP
     + "MSG: geometry_msgs/Quaternion\nfloat64 x\nfloat64 y\nfloat64 z\nfloat64 w\n"
 )
 
