@@ -69,6 +69,14 @@ def parse_value(text: str) -> Any:
         raise ConfigError(f"not a TOML value: {text!r} (strings with spaces need quotes)") from None
 
 
+def check_key(key: str) -> str:
+    """``key`` if it is a dotted config key (optionally ending in ``[i]``); else one
+    ConfigError line. Also for the keys of sweep axes and tuning spaces."""
+    if not _KEY.match(key):
+        raise ConfigError(f"{key!r} is not a dotted key (e.g. plant.disturbance.amplitude)")
+    return key
+
+
 def parse_override(spec: str) -> Override:
     """``KEY=VALUE``, ``KEY*=FACTOR`` or ``KEY+=OFFSET`` -> :class:`Override` (one-line ConfigError)."""
     if "=" not in spec:
@@ -78,8 +86,10 @@ def parse_override(spec: str) -> Override:
     if key.endswith(("*", "+")):
         key, op = key[:-1], key[-1] + "="
     key = key.strip()
-    if not _KEY.match(key):
-        raise ConfigError(f"--set {spec!r}: {key!r} is not a dotted key (e.g. plant.disturbance.amplitude)")
+    try:
+        check_key(key)
+    except ConfigError as exc:
+        raise ConfigError(f"--set {spec!r}: {exc}") from None
     try:
         v = parse_value(value)
     except ConfigError as exc:

@@ -82,14 +82,6 @@ def _ci(values: np.ndarray, stat: Any, seed: int) -> tuple[float, float]:
     return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
-def _median(x: np.ndarray, axis: int = -1) -> np.ndarray:
-    return np.median(x, axis=axis)
-
-
-def _mean(x: np.ndarray, axis: int = -1) -> np.ndarray:
-    return np.mean(x, axis=axis)
-
-
 def build_report(store: ResultStore) -> Report:
     meta = store.meta()
     variants: list[str] = json.loads(meta["variants"])
@@ -111,7 +103,7 @@ def build_report(store: ResultStore) -> Report:
         for j, r in enumerate(rows):
             vals = np.array([m[r] for m in mae[v].values() if math.isfinite(m.get(r, math.nan))])
             med = float(np.median(vals)) if vals.size else math.nan
-            lo, hi = _ci(vals, _median, 1000 * i + j)
+            lo, hi = _ci(vals, np.median, 1000 * i + j)
             medians[v][r] = (int(vals.size), med, lo, hi)
     pairs: dict[tuple[str, str], dict[str, tuple[int, float, float, float, float]]] = {}
     for ia, a in enumerate(variants):
@@ -127,7 +119,7 @@ def build_report(store: ResultStore) -> Report:
                     pairs[(a, b)][r] = (0, math.nan, math.nan, math.nan, math.nan)
                     continue
                 logr = np.log(xa / xb)
-                lo, hi = _ci(logr, _mean, 7919 * ia + j)
+                lo, hi = _ci(logr, np.mean, 7919 * ia + j)
                 pairs[(a, b)][r] = (
                     int(xa.size),
                     float(np.mean(xa < xb)),

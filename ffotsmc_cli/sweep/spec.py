@@ -44,7 +44,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from ffotsmc_cli.config.overrides import Override, parse_override
+from ffotsmc_cli.config.overrides import Override, check_key
 from ffotsmc_cli.config.types import ConfigError
 from ffotsmc_cli.control.controller import PAPER_ORDER, canonical_variant
 
@@ -74,7 +74,7 @@ class _Axis(_Strict):
     @classmethod
     def _dotted(cls, v: list[str]) -> list[str]:
         for k in v:
-            parse_override(f"{k}=0")  # the same key syntax as --set
+            check_key(k)  # the same key syntax as --set
         return v
 
 
@@ -312,7 +312,7 @@ def load_sweep(path: str | Path) -> Sweep:
         raise ConfigError(f"{p}: sweep.samples: {s.samples} draws but no random axis to draw")
     samples = s.samples or 1
     try:
-        fixed = [parse_override(f"{k}={_toml(v)}") for k, v in doc.set.items()]
+        fixed = [Override(check_key(k), "=", v) for k, v in doc.set.items()]
     except ConfigError as exc:
         raise ConfigError(f"{p}: set: {exc}") from None
     base = resolve_config(s.base) if not (p.parent / s.base).exists() else (p.parent / s.base)
@@ -335,12 +335,6 @@ def load_sweep(path: str | Path) -> Sweep:
     if sweep.n_points > MAX_POINTS:
         raise ConfigError(f"{p}: {sweep.n_points} points; at most {MAX_POINTS}")
     return sweep
-
-
-def _toml(v: Any) -> str:
-    import tomli_w
-
-    return tomli_w.dumps({"v": v}).split("=", 1)[1].strip()
 
 
 def check_sweep(sweep: Sweep) -> str:

@@ -28,7 +28,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-from ffotsmc_cli.config.overrides import Override, parse_override
+from ffotsmc_cli.config.overrides import Override, check_key
 from ffotsmc_cli.config.types import ConfigError
 
 #: The gains of eq. (27) the default space tunes (each by a factor on the config's value).
@@ -72,7 +72,7 @@ def parse_space(table: Any, source: str) -> list[Param]:
     for key, raw in table.items():
         where = f'{source}: tune.space."{key}"' if "." in key else f"{source}: tune.space.{key}"
         try:
-            parse_override(f"{key}=0")
+            check_key(key)
         except ConfigError as exc:
             raise ConfigError(f"{where}: {exc}") from None
         if not isinstance(raw, dict):
