@@ -66,9 +66,9 @@ def attachments_for(exp: BaseModel) -> tuple[list[tuple[str, str, bytes]], dict[
     atts: list[tuple[str, str, bytes]] = []
     meta: dict[str, dict[str, str]] = {}
     for key, path in input_files(exp).items():
-        data = path.read_bytes() if path.stat().st_size <= MAX_ATTACHMENT else None
-        entry = {"path": str(path), "sha256": hashlib.sha256(data or path.read_bytes()).hexdigest()}
-        if data is not None and not _packaged(path):
+        data = path.read_bytes()
+        entry = {"path": str(path), "sha256": hashlib.sha256(data).hexdigest()}
+        if len(data) <= MAX_ATTACHMENT and not _packaged(path):
             name = f"{INPUT_PREFIX}{key}/{path.name}"
             atts.append((name, _media_type(path), data))
             entry["attachment"] = name

@@ -400,11 +400,7 @@ def prepare(
     plant = make_plant(exp.plant, h)
     live = writer = None
     try:
-        plant = perturbed(plant, exp.perturbation)
-    except BaseException:
-        plant.close()
-        raise
-    try:
+        plant = perturbed(plant, exp.perturbation)  # on failure the plant itself is closed below
         plant.connect()
         check_reference_limits(run_limits(exp, plant), ref_x, ref_v, ref_a, h)  # and the plant's
         ref_ee = plant.forward_kinematics(ref_x) if KINEMATICS in plant.capabilities else None
