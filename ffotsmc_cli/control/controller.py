@@ -37,22 +37,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from ffotsmc_cli.control.fractional import PAPER_MEMORY, GLDerivative
-from ffotsmc_cli.control.observer import SlidingPerturbationObserver, SPOGains
-
-# ufuncs bound at module level: the hot path calls them ~40 times per step.
-absolute, add, copysign, maximum, minimum, multiply, power, sign, subtract = (
-    np.absolute,
-    np.add,
-    np.copysign,
-    np.maximum,
-    np.minimum,
-    np.multiply,
-    np.power,
-    np.sign,
-    np.subtract,
-)
-
+from ffotsmc_cli.control.fractional import PAPER_MEMORY, GLDerivative, gl_make_room, gl_past
+from ffotsmc_cli.control.observer import SlidingPerturbationObserver, SPOGains, spo_update
+from ffotsmc_cli.jit import kernel, warm_up_with
 
 @dataclass(frozen=True)
 class Orders:
@@ -149,16 +136,122 @@ class Diagnostics:
     psi_hat: NDArray[np.float64]
 
 
+# Rows of the controller's parameter table (SlidingModeController._par), per joint.
+# _H_A, _H_G, _H_R: h^-q of the three GL operators (orders alpha, 2 - alpha, 2 - beta - alpha).
+(_LAMBDA1, _R1, _R2, _NEG_K1, _NEG_K2, _K3, _CO) = range(7)
+(_H_A, _H_G, _H_R, _INV_ETA, _MO_ETA, _INV_MO_ETA, _LIM) = range(7, 14)
+_N_PAR = 14
+# Rows of its per-run memory: e(0), g(0) (the Caputo origins), and Co xdot of the last step.
+_E0, _G0, _CX = range(3)
+
+
+@kernel
+def _control_step(
+    x: NDArray[np.float64],
+    xdot: NDArray[np.float64],
+    x_d: NDArray[np.float64],
+    xddot_d: NDArray[np.float64],
+    par: NDArray[np.float64],
+    mem: NDArray[np.float64],
+    w_past: NDArray[np.float64],
+    buf: NDArray[np.float64],
+    pos: NDArray[np.int64],
+    flags: NDArray[np.int64],
+    h: float,
+    spo_par: NDArray[np.float64],
+    spo_z: NDArray[np.float64],
+    u_slot: NDArray[np.float64],
+    out: NDArray[np.float64],
+) -> None:
+    """One period of :class:`SlidingModeController` for every joint (its docstring
+    and the module's name the equations). ``pos``: the GL buffer's next column;
+    ``flags``: (started, torque limited); ``out`` = rows (e, s, u, tau)."""
+    n = x.shape[0]
+    started = flags[0] != 0
+    # (16) with u of the last period; at t = 0 no period has passed, so the SPO
+    # starts on the first measurement instead (SlidingPerturbationObserver.reset).
+    if started:
+        spo_update(x, u_slot, h, spo_par, spo_z)
+    else:
+        for j in range(n):
+            eta = spo_par[0, j]
+            spo_z[0, j] = x[j]
+            spo_z[1, j] = xdot[j]
+            spo_z[2, j] = 0.0
+            spo_z[3, j] = eta * xdot[j]
+    p = gl_make_room(buf, pos, w_past.shape[1])
+    limited = flags[1] != 0
+    for j in range(n):
+        e = x[j] - x_d[j]  # (5)
+        a = abs(e) ** par[_R1, j]  # g = lambda1 sig(e)^r1
+        g = (a if e >= 0.0 else -a) * par[_LAMBDA1, j]
+        if not started:
+            mem[_E0, j] = e
+            mem[_G0, j] = g
+        f_e = e - mem[_E0, j]  # Caputo: GL of e - e(0)
+        f_g = g - mem[_G0, j]  # (A11)-(A12): GL of g - g(0)
+        # GL sums, eq. (35): h^-q f_now + the past part (channels j, n + j, 2n + j)
+        d_alpha = par[_H_A, j] * f_e + gl_past(w_past, buf, p, j)  # cD^alpha e
+        d_g = par[_H_G, j] * f_g + gl_past(w_past, buf, p, n + j)  # D^(2-alpha)(g - g(0))
+        s = d_alpha + g  # (18)
+        b = abs(s) ** par[_R2, j]  # reach = -k1 s - k2 sig(s)^r2
+        reach = (b if s >= 0.0 else -b) * par[_NEG_K2, j] + par[_NEG_K1, j] * s
+        # (27): D^(2-beta-alpha)(reach) - D^(2-alpha)(g) - psi^ + xdd_d - k3 sgn(s)
+        u = par[_H_R, j] * reach + gl_past(w_past, buf, p, 2 * n + j)
+        sgn = 1.0 if s > 0.0 else (-1.0 if s < 0.0 else s)  # sgn(0) = 0, NaN stays NaN
+        u = (u - d_g - spo_z[2, j] + xddot_d[j] - par[_K3, j] * sgn) * par[_INV_ETA, j]
+        buf[j, p] = f_e
+        buf[n + j, p] = f_g
+        buf[2 * n + j, p] = reach
+        cx = par[_CO, j] * xdot[j]
+        tau = par[_MO_ETA, j] * u + cx  # (14)
+        mem[_CX, j] = cx
+        if limited:
+            lim = par[_LIM, j]
+            if tau > lim:
+                tau = lim
+            elif tau < -lim:
+                tau = -lim
+            # The observer must see the input actually applied (after the limit).
+            u_slot[j] = (tau - cx) * par[_INV_MO_ETA, j]
+        else:
+            u_slot[j] = u
+        out[0, j] = e
+        out[1, j] = s
+        out[2, j] = u
+        out[3, j] = tau
+    pos[0] = p + 1
+    flags[0] = 1
+
+
+@kernel
+def _applied(
+    tau: NDArray[np.float64],
+    commanded: NDArray[np.float64],
+    par: NDArray[np.float64],
+    mem: NDArray[np.float64],
+    u_slot: NDArray[np.float64],
+) -> None:
+    """SlidingModeController.applied: u of the applied torque, (14) inverted, where it
+    differs from the commanded one."""
+    for j in range(tau.shape[0]):
+        if tau[j] != commanded[j]:
+            u_slot[j] = (tau[j] - mem[_CX, j]) * par[_INV_MO_ETA, j]
+
+
 class SlidingModeController:
     """One controller for all five variants: eqs. (5), (18), (27), (14) + SPO (16).
 
-    The three GL operators of (18) and (27) run as one 3n-channel operator:
-    channels [0, n) carry e - e(0) at order alpha, [n, 2n) carry
-    g - g(0), g = lambda1 sig(e)^r1, at order 2 - alpha, and [2n, 3n) carry the
-    reaching law -k1 s - k2 sig(s)^r2 at order 2 - beta - alpha. Their past parts
-    are one ``vecdot`` at the start of the step; each output is then
-    h^-q f_now + past (see :meth:`GLDerivative.history`). The hot path is about
-    forty small numpy calls on preallocated arrays (see benchmarks/).
+    The three GL operators of (18) and (27) run as one 3n-channel operator
+    (:class:`GLDerivative`, whose buffer and weights the step uses): channels
+    [0, n) carry e - e(0) at order alpha, [n, 2n) carry g - g(0),
+    g = lambda1 sig(e)^r1, at order 2 - alpha, and [2n, 3n) carry the reaching
+    law -k1 s - k2 sig(s)^r2 at order 2 - beta - alpha. Each output is
+    h^-q f_now + the past part (:func:`gl_past`).
+
+    The step is one compiled call (:func:`_control_step`, ``ffotsmc_cli/jit.py``
+    says why): the observer's update, then per joint the arithmetic of the
+    module docstring in its order. ``benchmarks/bench_controller.py`` measures it.
     """
 
     def __init__(
@@ -181,59 +274,38 @@ class SlidingModeController:
         )
         self.spo = SlidingPerturbationObserver(spo or SPOGains.design(gains.eta), h)
         scale = self._gl.scale
-        self._scale_2n = scale[: 2 * n].copy()
-        self._scale_r = scale[2 * n :].copy()
-        self._f = np.zeros(3 * n)  # the operator's newest samples
-        self._e0 = np.zeros(n)
-        self._g0 = np.zeros(n)
-        self._dd = np.zeros(2 * n)  # [cD^alpha e, D^(2-alpha)(g - g0)]
-        self._g = np.zeros(n)
-        self._t = np.zeros(n)
-        self._cx = np.zeros(n)
-        self._started = False
-        self._inv_eta = 1.0 / gains.eta
-        self._mo_eta = gains.mo * gains.eta
-        self._inv_mo_eta = 1.0 / self._mo_eta
-        self._neg_k1 = -gains.k1
-        self._neg_k2 = -gains.k2
-        self._lim = gains.torque_limit
-        self._neg_lim = -gains.torque_limit
-        self._limited = bool(np.any(np.isfinite(gains.torque_limit)))
-        # Views and constants of the hot path, bound once (slicing and attribute
-        # look-ups cost as much as the arithmetic on 7-element arrays).
-        f, past, dd = self._f, self._gl.history(), self._dd
-        self._hot = (
-            f,
-            f[:n],
-            f[n : 2 * n],
-            f[: 2 * n],
-            f[2 * n :],
-            past[: 2 * n],
-            past[2 * n :],
-            dd,
-            dd[:n],
-            dd[n:],
-            self._g,
-            self._t,
-            self._cx,
-            gains.lambda1,
-            self.r1,
-            self.r2,
-            self._neg_k1,
-            self._neg_k2,
-            gains.k3,
-            gains.co,
-            self._scale_2n,
-            self._scale_r,
-            self._inv_eta,
-            self._mo_eta,
+        mo_eta = gains.mo * gains.eta
+        par = np.empty((_N_PAR, n))
+        par[_LAMBDA1], par[_R1], par[_R2] = gains.lambda1, self.r1, self.r2
+        par[_NEG_K1], par[_NEG_K2], par[_K3], par[_CO] = -gains.k1, -gains.k2, gains.k3, gains.co
+        par[_H_A], par[_H_G], par[_H_R] = scale[:n], scale[n : 2 * n], scale[2 * n :]
+        par[_INV_ETA], par[_MO_ETA], par[_INV_MO_ETA] = 1.0 / gains.eta, mo_eta, 1.0 / mo_eta
+        par[_LIM] = gains.torque_limit
+        self._par = par
+        self._mem = np.zeros((3, n))
+        self._out = np.zeros((4, n))  # e, s, u, tau
+        # [started, torque limited]: the first step starts the observer and the Caputo origins.
+        self._flags = np.array([0, int(np.any(np.isfinite(gains.torque_limit)))], dtype=np.int64)
+        gl, spo_ = self._gl, self.spo
+        self._args = (
+            par,
+            self._mem,
+            gl._w_past,
+            gl._buf,
+            gl._pos,
+            self._flags,
+            self.h,
+            spo_.par,
+            spo_.z,
+            spo_.u_slot,
+            self._out,
         )
-        z, spo_ = np.zeros, self.spo
+        out = self._out
         self.diag = Diagnostics(
-            e=z(n),
-            s=z(n),
-            u=z(n),
-            tau=z(n),
+            e=out[0],
+            s=out[1],
+            u=out[2],
+            tau=out[3],
             x1_hat=spo_.x1_hat,
             x2_hat=spo_.x2_hat,
             x3_hat=spo_.x3_hat,
@@ -243,7 +315,7 @@ class SlidingModeController:
     def reset(self) -> None:
         self._gl.reset()
         self.spo.u_slot[:] = 0.0
-        self._started = False
+        self._flags[0] = 0
 
     def step(
         self,
@@ -256,82 +328,8 @@ class SlidingModeController:
 
         The returned :class:`Diagnostics` arrays are overwritten by the next step.
         """
-        d = self.diag
-        (
-            f,
-            f_e,
-            f_g,
-            f_2n,
-            reach,
-            past_2n,
-            past_r,
-            dd,
-            dd_a,
-            dd_g,
-            gv,
-            t,
-            cx,
-            lambda1,
-            r1,
-            r2,
-            neg_k1,
-            neg_k2,
-            k3,
-            co,
-            scale_2n,
-            scale_r,
-            inv_eta,
-            mo_eta,
-        ) = self._hot
-        spo = self.spo
-        self._gl.history()  # past parts of all three GL sums (fills past_2n, past_r)
-        u_prev = spo.u_slot
-        # (16) with u of the last period; at t = 0 no period has passed, so the SPO
-        # starts on the first measurement instead (SlidingPerturbationObserver.reset).
-        psi_hat = spo.update(x, u_prev) if self._started else spo.reset(x, xdot)
-        e = subtract(x, x_d, out=d.e)  # (5)
-        absolute(e, out=gv)  # g = lambda1 sig(e)^r1
-        power(gv, r1, out=gv)
-        copysign(gv, e, out=gv)
-        gv *= lambda1
-        if not self._started:
-            self._e0[:] = e
-            self._g0[:] = gv
-            self._started = True
-        subtract(e, self._e0, out=f_e)  # Caputo: GL of e - e(0)
-        subtract(gv, self._g0, out=f_g)  # (A11)-(A12): GL of g - g(0)
-        multiply(scale_2n, f_2n, out=dd)  # [cD^alpha e, D^(2-alpha) g] = h^-q f + past
-        dd += past_2n
-        s = add(dd_a, gv, out=d.s)  # (18)
-        absolute(s, out=reach)  # reach = -k1 s - k2 sig(s)^r2
-        power(reach, r2, out=reach)
-        copysign(reach, s, out=reach)
-        reach *= neg_k2
-        multiply(neg_k1, s, out=t)
-        reach += t
-        self._gl.push(f)
-        # (27): D^(2-beta-alpha)(reach) - D^(2-alpha)(g) - psi^ + xdd_d - k3 sgn(s)
-        u = multiply(scale_r, reach, out=d.u)
-        u += past_r
-        u -= dd_g
-        u -= psi_hat
-        u += xddot_d
-        sign(s, out=t)
-        t *= k3
-        u -= t
-        u *= inv_eta
-        tau = multiply(mo_eta, u, out=d.tau)  # (14)
-        multiply(co, xdot, out=cx)
-        tau += cx
-        if self._limited:
-            minimum(tau, self._lim, out=tau)
-            maximum(tau, self._neg_lim, out=tau)
-            # The observer must see the input actually applied (after the limit).
-            subtract(tau, cx, out=u_prev)
-            u_prev *= self._inv_mo_eta
-        else:
-            u_prev[:] = u
-        return d
+        _control_step(x, xdot, x_d, xddot_d, *self._args)
+        return self.diag
 
     def applied(self, tau: NDArray[np.float64]) -> None:
         """The torque the plant really applied this period, after its own limits.
@@ -341,8 +339,15 @@ class SlidingModeController:
         nothing changes (the u of the last :meth:`step` stands, to the bit).
         """
         d_tau = self.diag.tau
-        if tau is d_tau or not (tau != d_tau).any():
-            return
-        u_prev = self.spo.u_slot
-        np.subtract(tau, self._cx, out=u_prev)
-        u_prev *= self._inv_mo_eta
+        if tau is not d_tau:
+            _applied(tau, d_tau, self._par, self._mem, self.spo.u_slot)
+
+
+@warm_up_with
+def _warm_up() -> None:
+    one = np.ones(1)
+    ctrl = SlidingModeController(
+        VARIANTS["FFOTSMCSPO"], Gains(one, one, one, one, one, one, one, torque_limit=one), 0.002
+    )
+    d = ctrl.step(one, one, one, one)
+    ctrl.applied(d.tau * 0.5)

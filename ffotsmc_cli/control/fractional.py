@@ -23,6 +23,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ffotsmc_cli.jit import kernel
+
 #: Memory length of eq. (35): the paper truncates the GL sum after 50 terms.
 PAPER_MEMORY = 50
 
@@ -45,6 +47,50 @@ def gl_weights(order: float, count: int) -> NDArray[np.float64]:
     return w
 
 
+# --- the streaming sum, compiled (ffotsmc_cli/jit.py); the controller's step uses these too ---
+
+
+@kernel
+def gl_make_room(buf: NDArray[np.float64], pos: NDArray[np.int64], past_len: int) -> int:
+    """The column the next sample goes to. When the buffer is full, its last
+    ``past_len`` samples move back to its start first (once every few hundred steps)."""
+    p = pos[0]
+    if p == buf.shape[1]:
+        buf[:, :past_len] = buf[:, p - past_len : p]
+        p = past_len
+        pos[0] = p
+    return p
+
+
+@kernel
+def gl_past(w_past: NDArray[np.float64], buf: NDArray[np.float64], p: int, c: int) -> float:
+    """sum_{k>=1} h^-q w_k f(t_n - k h) of channel ``c``: the pre-scaled past weights
+    (oldest first) against the samples just before column ``p``."""
+    m1 = w_past.shape[1]
+    base = p - m1
+    acc = 0.0
+    for i in range(m1):
+        acc += w_past[c, i] * buf[c, base + i]
+    return acc
+
+
+@kernel
+def _gl_history(
+    w_past: NDArray[np.float64], buf: NDArray[np.float64], pos: NDArray[np.int64], out: NDArray[np.float64]
+) -> None:
+    p = pos[0]
+    for c in range(out.shape[0]):
+        out[c] = gl_past(w_past, buf, p, c)
+
+
+@kernel
+def _gl_push(buf: NDArray[np.float64], pos: NDArray[np.int64], past_len: int, f: NDArray[np.float64]) -> None:
+    p = gl_make_room(buf, pos, past_len)
+    for c in range(f.shape[0]):
+        buf[c, p] = f[c]
+    pos[0] = p + 1
+
+
 class GLDerivative:
     """Streaming GL derivative of eq. (35), vectorised over channels (joints).
 
@@ -53,7 +99,8 @@ class GLDerivative:
     scaled by ``h**-q``. The cost is O(memory) per step and the state never grows:
     the last ``memory - 1`` samples sit contiguously at the end of a fixed buffer
     (when the buffer is full they are moved back to its start, once every few
-    hundred steps), so the sum is one ``np.vecdot`` over a contiguous slice.
+    hundred steps), so the sum is one dot product over a contiguous slice per
+    channel (compiled: :func:`gl_past`).
 
     Samples before the first call are zero, which is the GL/Riemann–Liouville
     derivative from the initial time t0 (eq. (32) sums from t0). With
@@ -90,7 +137,9 @@ class GLDerivative:
         self._past_len = self.memory - 1
         self._cap = self._past_len + max(256, 4 * self.memory)
         self._buf = np.zeros((n, self._cap))
-        self._p = self._past_len  # next write position; samples before t0 are zero
+        #: [next write column]; samples before t0 are zero. An array, so that a compiled
+        #: caller (the controller's step) can move it on.
+        self._pos = np.array([self._past_len], dtype=np.int64)
         self._f0: NDArray[np.float64] | None = None
         self._out = np.empty(n)
 
@@ -107,7 +156,7 @@ class GLDerivative:
     def reset(self) -> None:
         """Forget the history (the next sample becomes t0)."""
         self._buf[:] = 0.0
-        self._p = self._past_len
+        self._pos[0] = self._past_len
         self._f0 = None
 
     def history(self) -> NDArray[np.float64]:
@@ -117,18 +166,12 @@ class GLDerivative:
         caller compute the past part before the newest sample is known, as the
         controller does for its three operators in one call. Returns a reused array.
         """
-        p = self._p
-        return np.vecdot(self._w_past, self._buf[:, p - self._past_len : p], out=self._out)
+        _gl_history(self._w_past, self._buf, self._pos, self._out)
+        return self._out
 
     def push(self, f: NDArray[np.float64]) -> None:
         """Append the newest sample (already Caputo-shifted if that is wanted)."""
-        p = self._p
-        if p == self._cap:
-            m1 = self._past_len
-            self._buf[:, :m1] = self._buf[:, p - m1 : p]
-            p = m1
-        self._buf[:, p] = f
-        self._p = p + 1
+        _gl_push(self._buf, self._pos, self._past_len, np.ascontiguousarray(f, dtype=np.float64))
 
     def step(self, f: ArrayLike) -> NDArray[np.float64]:
         """Push the newest sample ``f`` (one value per channel); return D^q f now.

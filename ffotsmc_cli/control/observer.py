@@ -100,6 +100,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ffotsmc_cli.jit import kernel
+
 #: Default boundary-layer width eps (position units, rad for a revolute joint).
 DEFAULT_EPS = 1e-3
 #: g2/g1 = CRITICAL_G2_OVER_G1 * eta^2 gives critical damping in eq. (17).
@@ -193,14 +195,44 @@ def discrete_gains(eta: float, g1: float, g2: float, eps: float, h: float) -> ND
     return p_f @ np.linalg.solve(obs, np.array([0.0, 0.0, 1.0]))
 
 
+@kernel
+def spo_update(
+    y: NDArray[np.float64], u: NDArray[np.float64], h: float, par: NDArray[np.float64], z: NDArray[np.float64]
+) -> None:
+    """One period of the discrete SPO (module docstring), per joint, in place on
+    ``z`` = rows (x^1, x^2, psi^, x^3): predict with ``u`` held, correct by the
+    saturated innovation of the new measurement ``y``. ``par`` = rows
+    (eta, L_1, L_2, L_3, eps). NaN passes through the saturation, so a diverging
+    loop is seen as diverged."""
+    hh = 0.5 * h * h
+    for j in range(y.shape[0]):
+        eta, eps = par[0, j], par[4, j]
+        x1, x2, psi = z[0, j], z[1, j], z[2, j]
+        drive = eta * u[j]
+        # prediction: the double integrator of (13), eta u + psi^ held over the period
+        x1p = x1 + h * x2 + hh * psi + hh * drive
+        x2p = x2 + h * psi + h * drive
+        # correction: sat of (16), the innovation clipped to the boundary layer
+        d = y[j] - x1p
+        if d > eps:
+            d = eps
+        elif d < -eps:
+            d = -eps
+        x2n = x2p + par[2, j] * d
+        psin = psi + par[3, j] * d
+        z[0, j] = x1p + par[1, j] * d
+        z[1, j] = x2n
+        z[2, j] = psin
+        z[3, j] = eta * x2n - psin / eta  # x^3, eq. (15)
+
+
 class SlidingPerturbationObserver:
     """SPO of eq. (16) for n joints, discretised as in the module docstring.
 
-    One step is two dense matrix-vector products over all joints: the predicted
-    position x^1- from [x^1, x^2, psi^, u], then the new state
-    [x^1, x^2, psi^, x^3] from [x^1, x^2, psi^, u, delta] with
-    delta = clip(y - x^1-, -eps, eps) (x^3 is eq. (15) applied to the new
-    estimates). Both matrices are block-diagonal per joint, built once.
+    One step is :func:`spo_update`: per joint, the prediction over one period from
+    (x^1, x^2, psi^, u), then the correction by delta = clip(y - x^1-, -eps, eps)
+    through the gains L, and x^3 by eq. (15). The controller's compiled step
+    calls the same function.
     """
 
     def __init__(self, gains: SPOGains, h: float) -> None:
@@ -211,29 +243,12 @@ class SlidingPerturbationObserver:
         self.L = np.stack(
             [discrete_gains(gains.eta[j], gains.g1[j], gains.g2[j], gains.eps[j], h) for j in range(n)]
         )  # (n, 3)
-        hh = 0.5 * h * h
-        pred = np.zeros((n, 4 * n))  # x^1- from [x^1, x^2, psi^, u]
-        big = np.zeros((4 * n, 5 * n))  # [x^1, x^2, psi^, x^3] from [x^1, x^2, psi^, u, delta]
-        for j in range(n):
-            eta = gains.eta[j]
-            # Prediction over one period, rows x^1, x^2, psi^ ; columns x^1, x^2, psi^, u.
-            f = np.array([[1.0, h, hh, hh * eta], [0.0, 1.0, h, h * eta], [0.0, 0.0, 1.0, 0.0]])
-            pred[j, [j, n + j, 2 * n + j, 3 * n + j]] = f[0]
-            rows = [j, n + j, 2 * n + j]
-            for col, src in enumerate((j, n + j, 2 * n + j, 3 * n + j)):
-                big[rows, src] = f[:, col]
-            big[rows, 4 * n + j] = self.L[j]
-            big[3 * n + j] = eta * big[n + j] - big[2 * n + j] / eta  # x^3, eq. (15)
-        self._pred = pred
-        self._m = big
-        self._v = np.zeros(5 * n)
-        self._z = np.zeros(4 * n)
-        self._eps = gains.eps.copy()
-        self._neg_eps = -gains.eps
+        #: Per joint: eta, the correction gains L_1..L_3, eps (rows).
+        self.par = np.ascontiguousarray(np.vstack([gains.eta, self.L.T, gains.eps]))
+        #: The estimates, rows x^1, x^2, psi^, x^3.
+        self.z = np.zeros((4, n))
         #: Where the caller may write u of the last period directly (see update).
-        self.u_slot = self._v[3 * n : 4 * n]
-        v, z = self._v, self._z
-        self._views = (v, v[: 4 * n], v[4 * n :], v[: 3 * n], z[: 3 * n], z[2 * n : 3 * n])
+        self.u_slot = np.zeros(n)
 
     def reset(
         self, x1: ArrayLike, x2: ArrayLike | None = None, psi: ArrayLike | None = None
@@ -244,13 +259,11 @@ class SlidingPerturbationObserver:
         unless known) and x^3 = eta x^2 - psi^ / eta, eq. (15). No update follows at
         t = 0: :meth:`update` spans a period, and none has passed. Returns psi^.
         """
-        n = self.n
-        self._v[:n] = x1
-        self._v[n : 2 * n] = 0.0 if x2 is None else x2
-        self._v[2 * n : 3 * n] = 0.0 if psi is None else psi
-        eta = self.gains.eta
-        self._z[: 3 * n] = self._v[: 3 * n]
-        self._z[3 * n :] = eta * self._z[n : 2 * n] - self._z[2 * n : 3 * n] / eta
+        z, eta = self.z, self.gains.eta
+        z[0] = x1
+        z[1] = 0.0 if x2 is None else x2
+        z[2] = 0.0 if psi is None else psi
+        z[3] = eta * z[1] - z[2] / eta
         return self.psi_hat
 
     def update(self, y: ArrayLike, u_prev: ArrayLike) -> NDArray[np.float64]:
@@ -259,30 +272,24 @@ class SlidingPerturbationObserver:
         Returns psi^ (a view into the state). Passing :attr:`u_slot` as ``u_prev``
         (after writing u into it) saves a copy.
         """
-        v, v4, delta, v3, z3, psi = self._views
         if u_prev is not self.u_slot:
             self.u_slot[:] = u_prev
-        np.dot(self._pred, v4, out=delta)  # x^1- (prediction)
-        np.subtract(y, delta, out=delta)  # innovation
-        np.minimum(delta, self._eps, out=delta)  # boundary layer: sat of (16)
-        np.maximum(delta, self._neg_eps, out=delta)
-        np.dot(self._m, v, out=self._z)
-        v3[:] = z3
-        return psi
+        spo_update(np.asarray(y, dtype=np.float64), self.u_slot, self.h, self.par, self.z)
+        return self.psi_hat
 
     @property
     def x1_hat(self) -> NDArray[np.float64]:
-        return self._z[: self.n]
+        return self.z[0]
 
     @property
     def x2_hat(self) -> NDArray[np.float64]:
-        return self._z[self.n : 2 * self.n]
+        return self.z[1]
 
     @property
     def psi_hat(self) -> NDArray[np.float64]:
-        return self._z[2 * self.n : 3 * self.n]
+        return self.z[2]
 
     @property
     def x3_hat(self) -> NDArray[np.float64]:
         """x^3 = eta x^2 - psi^ / eta, eq. (15) applied to the estimates."""
-        return self._z[3 * self.n :]
+        return self.z[3]

@@ -53,6 +53,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ffotsmc_cli.config.types import ConfigError
+from ffotsmc_cli.jit import kernel, warm_up_with
 from ffotsmc_cli.plants.base import EXTERNAL_TORQUE, KINEMATICS, Plant
 
 #: Stand-in resolution for "no quantisation" (counts_per_rev = 0): 2^50 counts per
@@ -60,6 +61,45 @@ from ffotsmc_cli.plants.base import EXTERNAL_TORQUE, KINEMATICS, Plant
 IDEAL_COUNTS = float(2**50)
 
 ArmT = TypeVar("ArmT", bound="SimulatedArm")
+
+
+@kernel
+def _clip(tau: NDArray[np.float64], limit: NDArray[np.float64], out: NDArray[np.float64]) -> None:
+    """The drive: ``out`` = tau clipped to +-limit (NaN passes)."""
+    for j in range(tau.shape[0]):
+        t, lim = tau[j], limit[j]
+        out[j] = lim if t > lim else (-lim if t < -lim else t)
+
+
+@kernel
+def _encoder_sample(
+    q: NDArray[np.float64],
+    ee: NDArray[np.float64],
+    w: int,
+    Q: NDArray[np.float64],
+    V: NDArray[np.float64],
+    E: NDArray[np.float64],
+    q_scale: NDArray[np.float64],
+    q_step: NDArray[np.float64],
+    inv_h: float,
+    quantise: bool,
+) -> None:
+    """The sensors into row ``w`` of the rings: encoder positions (quantised to whole
+    counts), their backward difference as the velocity, the true end effector."""
+    prev = w - 1 if w > 0 else Q.shape[0] - 1
+    for j in range(Q.shape[1]):
+        qj = np.rint(q[j] * q_scale[j]) * q_step[j] if quantise else q[j]
+        Q[w, j] = qj
+        V[w, j] = (qj - Q[prev, j]) * inv_h
+    for i in range(3):
+        E[w, i] = ee[i]
+
+
+@warm_up_with
+def _warm_up() -> None:
+    one, ring = np.ones(1), np.ones((2, 1))
+    _clip(one, one, one)
+    _encoder_sample(one, np.ones(3), 1, ring, ring.copy(), np.ones((2, 3)), one, one, 1.0, True)
 
 
 def per_joint_array(value: ArrayLike, n: int, name: str, dtype: Any = np.float64) -> NDArray:
@@ -220,15 +260,13 @@ class SimulatedArm(Plant):
             raise ValueError("torque_limit must be > 0, counts_per_rev and delay_samples >= 0")
         # Drive.
         self._hi = self.torque_limit.copy()
-        self._lo = -self.torque_limit
         self._tau_joint = np.zeros(n) if tau_joint is None else tau_joint
         # Encoder.
         counts = np.where(self.counts_per_rev > 0, self.counts_per_rev.astype(np.float64), IDEAL_COUNTS)
         self._q_scale = counts / (2.0 * math.pi)
         self._q_step = (2.0 * math.pi) / counts
         self._quantise = bool(np.any(self.counts_per_rev > 0))
-        # 1/h per joint: an array operand costs less per call than a Python float.
-        self._inv_h = np.full(n, 1.0 / self.h)
+        self._inv_h = 1.0 / self.h
         # Delay: ring buffers of the encoder reading, its velocity and the true end effector.
         d = self.delay_samples
         self._L = int(d.max()) + 1
@@ -274,12 +312,10 @@ class SimulatedArm(Plant):
         one, and only the drive's is returned (what the SPO (16) is told was applied)."""
         tc = self._tau_joint
         if self._ext is None:
-            np.minimum(tau, self._hi, out=tc)
-            np.maximum(tc, self._lo, out=tc)
+            _clip(tau, self._hi, tc)
             return tc
         a = self._applied
-        np.minimum(tau, self._hi, out=a)
-        np.maximum(a, self._lo, out=a)
+        _clip(tau, self._hi, a)
         np.add(a, self._ext, out=tc)
         return a
 
@@ -330,16 +366,11 @@ class SimulatedArm(Plant):
         """The sensors at the end of a period: encoder sample and end effector into the ring."""
         self._k += 1
         w = self._w = (self._w + 1) % self._L
-        qw, vw = self._Q_rows[w], self._V_rows[w]
-        if self._quantise:
-            np.multiply(q, self._q_scale, out=qw)
-            np.rint(qw, out=qw)
-            np.multiply(qw, self._q_step, out=qw)
-        else:
-            qw[:] = q
-        np.subtract(qw, self._Q_rows[w - 1], out=vw)  # w - 1 = -1 wraps to the last row
-        np.multiply(vw, self._inv_h, out=vw)
-        self._E_rows[w][:] = ee
+        if type(q) is not np.ndarray or type(ee) is not np.ndarray:  # PyBullet's lists
+            q, ee = np.asarray(q, dtype=np.float64), np.asarray(ee, dtype=np.float64)
+        _encoder_sample(
+            q, ee, w, self._Q, self._V, self._E, self._q_scale, self._q_step, self._inv_h, self._quantise
+        )
 
     @abc.abstractmethod
     def _advance(self, tau_joint: NDArray[np.float64]) -> tuple[Any, Any]:

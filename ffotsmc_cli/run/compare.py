@@ -46,7 +46,7 @@ import ffotsmc_cli.config as C
 from ffotsmc_cli.control.controller import canonical_variant
 from ffotsmc_cli.plants.base import plant_class
 from ffotsmc_cli.run import run_experiment
-from ffotsmc_cli.run.setup import RunResult, StopFlag, utc_stamp
+from ffotsmc_cli.run.setup import RunResult, StopFlag, utc_stamp, warm_up_for
 
 #: Seconds the parent waits, after a stop, for workers that had the signal too.
 GROUP_GRACE_S = 0.5
@@ -189,14 +189,25 @@ def run_variants(
     variants = list(dict.fromkeys(canonical_variant(v) for v in variants))  # no duplicates
     for v in variants:
         exp.controller.orders_for(v)  # "custom" without orders fails here, before forking
-    folder = Path(log_dir or exp.log.dir) / f"{exp.name}-compare-{utc_stamp()}"
-    i = 1
-    while folder.exists():
-        folder = folder.with_name(f"{exp.name}-compare-{utc_stamp()}-{i}")
-        i += 1
+    folder = _claim_folder(Path(log_dir or exp.log.dir), f"{exp.name}-compare-{utc_stamp()}")
     tasks = [(exp, config_text, v, folder / f"{v}.mcap", config_label, view) for v in variants]
     jobs = max(1, jobs or min(len(tasks), os.cpu_count() or 1))
     return run_tasks(tasks, jobs=jobs, progress=progress)
+
+
+def _claim_folder(parent: Path, name: str) -> Path:
+    """A new folder ``parent/name`` (``name-1``, ``name-2``, ... if taken), created here:
+    ``mkdir`` claims it atomically, so two compares started in the same second never
+    share one (an existence check before creating it let them, and their logs collided)."""
+    parent.mkdir(parents=True, exist_ok=True)
+    for i in range(10_000):
+        folder = parent / (name if i == 0 else f"{name}-{i}")
+        try:
+            folder.mkdir()
+            return folder
+        except FileExistsError:
+            continue
+    raise FileExistsError(17, "no free compare folder name", str(parent / name))
 
 
 def run_tasks(tasks: list[tuple], *, jobs: int, progress: bool | None = None) -> Comparison:
@@ -209,6 +220,7 @@ def run_tasks(tasks: list[tuple], *, jobs: int, progress: bool | None = None) ->
     try:
         if wall or jobs <= 1 or len(tasks) == 1 or "fork" not in mp.get_all_start_methods():
             return _serial(tasks, bar.update)
+        warm_up_for(tasks[0][0])  # the workers inherit the compiled kernels
         return _parallel(tasks, jobs, bar.update)
     finally:
         bar.close()

@@ -13,14 +13,13 @@ tick.
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 
 import numpy as np
 
 from ffotsmc_cli.analysis.mae import mae_deg_mm, peak_deg_mm
-from ffotsmc_cli.run.safety import run_limits
+from ffotsmc_cli.run.safety import NOT_FINITE, run_limits
 from ffotsmc_cli.run.setup import RunResult, Session, StopFlag
 
 
@@ -68,9 +67,8 @@ def run_lockstep(session: Session, *, progress: bool | None = None) -> RunResult
     wall0 = perf()
     log, measure, apply, step, applied = session.log, plant.measure, plant.apply, ctrl.step, ctrl.applied
     end_effector = plant.end_effector
-    isfinite = math.isfinite
     limits = run_limits(session.exp, plant)
-    within = limits.within()
+    check = limits.within()
     try:
         # Overflow on the way to inf/NaN is detected below; numpy's warnings would
         # only clutter the one-line message the user gets.
@@ -86,14 +84,14 @@ def run_lockstep(session: Session, *, progress: bool | None = None) -> RunResult
                 d = step(x, xdot, ref_x[k], ref_a[k])
                 compute = perf() - c0
                 ee = end_effector().copy() if has_ee else None
-                if not isfinite(float(x.sum() + xdot.sum() + d.tau.sum())):
+                bad = check(x, xdot, d.tau, d.e)
+                if bad:  # not finite, or [limits]: it no longer tracks
                     log(k, x, xdot, d, d.tau, ee, h, compute)
                     status = "diverged"
-                    reason = f"non-finite state or torque at sample {k} (t = {k * h:.3f} s)"
-                    break
-                if not within(x, d.e):  # [limits]: it no longer tracks
-                    log(k, x, xdot, d, d.tau, ee, h, compute)
-                    status, reason = "diverged", limits.violation(k, h, x, d.e)
+                    if bad == NOT_FINITE:
+                        reason = f"non-finite state or torque at sample {k} (t = {k * h:.3f} s)"
+                    else:
+                        reason = limits.violation(k, h, x, d.e)
                     break
                 try:
                     tau = apply(d.tau)

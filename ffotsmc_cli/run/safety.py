@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 import ffotsmc_cli.config as C
+from ffotsmc_cli.jit import kernel, warm_up_with
 from ffotsmc_cli.plants.base import WallClockPlant
 
 
@@ -57,6 +58,33 @@ def check_reference(
         )
 
 
+#: What :meth:`RunLimits.within`'s check returns when a tick ends the run.
+NOT_FINITE, OUT_OF_LIMITS = 1, 2
+
+
+@kernel
+def _tick_check(
+    x: np.ndarray, xdot: np.ndarray, tau: np.ndarray, e: np.ndarray, bounds: np.ndarray
+) -> int:
+    """0, NOT_FINITE or OUT_OF_LIMITS for one tick; ``bounds`` = rows (tracking bound,
+    mid-range, half-range) per joint. NaN fails every comparison, so it is out of
+    the limits too, but non-finite is reported first."""
+    n = x.shape[0]
+    for j in range(n):
+        if not (math.isfinite(x[j]) and math.isfinite(xdot[j]) and math.isfinite(tau[j])):
+            return NOT_FINITE
+    for j in range(n):
+        if not (abs(e[j]) <= bounds[0, j] and abs(x[j] - bounds[1, j]) <= bounds[2, j]):
+            return OUT_OF_LIMITS
+    return 0
+
+
+@warm_up_with
+def _warm_up() -> None:
+    one = np.ones(1)
+    _tick_check(one, one, one, one, np.ones((3, 1)))
+
+
 @dataclass
 class RunLimits:
     """Per-joint bounds a run must keep (rad, rad/s, rad/s^2; m for a prismatic joint).
@@ -74,28 +102,21 @@ class RunLimits:
     acceleration_max: np.ndarray
     position_source: list[str]
 
-    def within(self) -> Callable[[np.ndarray, np.ndarray], bool]:
-        """A per-tick test ``ok(x, e)``: |e| within the tracking bound and x within the
-        position limits, as |x - mid| <= half-range. Four ufunc calls on preallocated
-        buffers (about half the cost of the plain comparisons; the loop pays it every
-        tick); :meth:`violation` says what is wrong when it is False."""
-        n = self.tracking_max.size
+    def within(self) -> Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], int]:
+        """The per-tick test of a simulated run, ``check(x, xdot, tau, e)``: 0 when the
+        state and torque are finite, |e| is within the tracking bound and x within
+        the position limits; :data:`NOT_FINITE` or :data:`OUT_OF_LIMITS` otherwise
+        (:meth:`violation` then says which joint). One compiled call
+        (:func:`_tick_check`), as the loop pays it every tick."""
         big = 1e300  # a one-sided limit as a finite range, so mid and half stay finite
         lo, hi = np.maximum(self.position_min, -big), np.minimum(self.position_max, big)
-        mid = (lo + hi) / 2
-        bound = np.concatenate([self.tracking_max, (hi - lo) / 2])
-        buf, flag = np.empty(2 * n), np.empty(2 * n, dtype=bool)
-        be, bx = buf[:n], buf[n:]
-        absolute, subtract, less_equal, all_ = np.absolute, np.subtract, np.less_equal, np.logical_and.reduce
+        mid, half = (lo + hi) / 2, (hi - lo) / 2
+        bounds = np.ascontiguousarray(np.vstack([self.tracking_max, mid, half]))
 
-        def ok(x: np.ndarray, e: np.ndarray) -> bool:
-            absolute(e, out=be)
-            subtract(x, mid, out=bx)
-            absolute(bx, out=bx)
-            less_equal(buf, bound, out=flag)
-            return bool(all_(flag))
+        def check(x: np.ndarray, xdot: np.ndarray, tau: np.ndarray, e: np.ndarray) -> int:
+            return _tick_check(x, xdot, tau, e, bounds)
 
-        return ok
+        return check
 
     def violation(self, k: int, h: float, x: np.ndarray, e: np.ndarray) -> str:
         """Why tick k breaks the limits ("" when it does not): |e| above the tracking

@@ -34,6 +34,7 @@ from ffotsmc_cli import __version__
 from ffotsmc_cli.control.controller import Diagnostics, Gains, SlidingModeController, canonical_variant
 from ffotsmc_cli.control.observer import SPOGains
 from ffotsmc_cli.control.trajectory import ConstantReference, SineReference, Trajectory
+from ffotsmc_cli.jit import warm_up
 from ffotsmc_cli.logs import LogWriter, git_revision
 from ffotsmc_cli.plants.base import KINEMATICS, Plant, make_plant, plant_class
 from ffotsmc_cli.plants.perturbed import perturbed
@@ -136,6 +137,16 @@ def make_lockstep_plant(exp: C.Experiment) -> Plant:
             f"plant.type: {exp.plant.type!r} runs on the wall clock; this needs a simulated plant"
         )
     return make_plant(exp.plant, exp.run.sample_time_s)
+
+
+def warm_up_for(exp: C.Experiment) -> None:
+    """Compile or load, in this process, every kernel a run of ``exp`` uses
+    (``ffotsmc_cli/jit.py``): a process that forks run workers calls it first, so that
+    each worker inherits them instead of loading them again."""
+    import ffotsmc_cli.run.safety  # noqa: F401 - its kernel: the per-tick check
+
+    _plant_class(exp)  # imports the plant's module, with its kernels
+    warm_up()
 
 
 def _plant_class(exp: C.Experiment) -> type[Plant]:
@@ -403,6 +414,7 @@ def prepare(
         plant = perturbed(plant, exp.perturbation)  # on failure the plant itself is closed below
         plant.connect()
         check_reference_limits(run_limits(exp, plant), ref_x, ref_v, ref_a, h)  # and the plant's
+        warm_up()  # every compiled kernel ready before the first tick (ffotsmc_cli/jit.py)
         ref_ee = plant.forward_kinematics(ref_x) if KINEMATICS in plant.capabilities else None
         meta = run_metadata(exp, variant, plant, planned, config_label)
         attachments, inputs = attachments_for(exp)

@@ -140,6 +140,20 @@ def _worker_init(parent: int) -> None:
 OnRow = Callable[[dict[str, Any]], None]
 
 
+def _warm_up(tasks: Sequence[Task]) -> None:
+    """The kernels of the sweep's runs, loaded before the pool forks (``run.setup.warm_up_for``);
+    a base config that does not load is left to the workers to report."""
+    from ffotsmc_cli.config import ConfigError, load_experiment
+    from ffotsmc_cli.run.setup import warm_up_for
+
+    if tasks:
+        try:
+            exp, _ = load_experiment(tasks[0].base, tasks[0].overrides)
+        except ConfigError:
+            return
+        warm_up_for(exp)
+
+
 def run_local(tasks: Sequence[Task], jobs: int, on_row: OnRow, stop: StopFlag) -> None:
     """Every task on a pool of ``jobs`` forked workers (module docstring)."""
     import multiprocessing as mp
@@ -149,6 +163,7 @@ def run_local(tasks: Sequence[Task], jobs: int, on_row: OnRow, stop: StopFlag) -
     pending: deque[Task] = deque(tasks)
     attempts: Counter[Task] = Counter()
     ctx = mp.get_context("fork")
+    _warm_up(tasks)
 
     def retry(t: Task, why: str) -> None:
         attempts[t] += 1

@@ -1,0 +1,70 @@
+"""The project's one way of compiling per-tick arithmetic: ``numba.njit``, configured once.
+
+Why a compiler, and why numba
+-----------------------------
+On a 7-joint arm every array in the 2 ms loop has 7 elements, so a numpy call
+costs its dispatch (about 0.7 us here, more inside the loop, where the caches
+are cold), not its arithmetic. The controller of eq. (27) with its observer (16)
+was about forty such calls, 29 us per step; the whole MuJoCo tick was about a
+hundred calls, 113 us, against the 40 us that 50x real time allows
+(``benchmarks/bench_sim7.py``, ``benchmarks/bench_controller.py``; the numbers
+are in the README). Compiled, the same per-joint arithmetic runs in about a
+microsecond plus one call's dispatch. Numba compiles the plain Python loops that
+spell the equations, so the compiled code reads like the paper, and it needs no
+C compiler on the user's machine (wheels for every platform numpy has);
+``NUMBA_DISABLE_JIT=1`` runs the same functions as Python, for a debugger.
+
+Settings, the same for every kernel
+-----------------------------------
+* ``cache=True``: the machine code is written next to the module (or, where that
+  is read-only, to numba's user cache) and reused by later processes, so only
+  the first run after an install pays the compilation (about a second per
+  kernel); forked workers inherit what their parent has loaded.
+* ``error_model="numpy"``: a division by zero gives inf or NaN, as in numpy, and
+  never raises inside the loop; the loop's finiteness check then reports the
+  run as diverged.
+* no ``fastmath``: IEEE semantics, so NaN propagates and a diverging run is seen
+  as diverged, and the results do not depend on the compiler's reassociation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import numba
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def kernel(fn: F) -> F:
+    """``fn`` compiled with the project's settings (module docstring)."""
+    return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)  # type: ignore[return-value]
+
+
+# --- warming up: compile or load every kernel before the loop's first tick ---------------
+#
+# A kernel is compiled (or loaded from the cache) on its first call: about 0.4 s for
+# the first kernel of a process (numba's own start), a few ms for each one after it.
+# Inside the loop that would be one very late tick: a real-time loop would miss its
+# deadlines, and a simulated run's wall time would carry it. So each module that has
+# kernels registers a function that calls them once on small arrays of the types the
+# loop passes, and ``run.setup.prepare`` runs them all before the loop starts (a
+# process that forks run workers runs them first, so that the workers inherit them).
+
+_WARM_UPS: list[Callable[[], None]] = []
+_warm: set[Callable[[], None]] = set()
+
+
+def warm_up_with(fn: Callable[[], None]) -> Callable[[], None]:
+    """Register ``fn`` (calls its module's kernels once) for :func:`warm_up`."""
+    _WARM_UPS.append(fn)
+    return fn
+
+
+def warm_up() -> None:
+    """Compile or load every kernel of the modules imported so far (each once per process)."""
+    for fn in _WARM_UPS:
+        if fn not in _warm:
+            fn()
+            _warm.add(fn)
