@@ -36,33 +36,21 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from ffotsmc_cli.config import Experiment, load_experiment  # noqa: E402
 from ffotsmc_cli.logs import LogWriter, read_log  # noqa: E402
+from ffotsmc_cli.logs.schema import JOINT_SIGNALS  # noqa: E402
 from ffotsmc_cli.run import run_experiment  # noqa: E402
-from ffotsmc_cli.run.setup import make_controller, make_lockstep_plant  # noqa: E402
+from ffotsmc_cli.run.setup import make_controller, make_lockstep_plant, warm_up_for  # noqa: E402
 
 CONFIGS = {
     "mujoco": ROOT / "configs" / "sim-iiwa-mujoco" / "assembly.toml",
     "pybullet": ROOT / "configs" / "sim-iiwa" / "assembly.toml",
 }
-LOGGED = (
-    "x",
-    "xdot",
-    "x_d",
-    "xdot_d",
-    "xddot_d",
-    "e",
-    "s",
-    "u",
-    "tau",
-    "x1_hat",
-    "x2_hat",
-    "x3_hat",
-    "psi_hat",
-)
 
 
 def with_plant(exp: Experiment, **plant) -> Experiment:
@@ -107,6 +95,7 @@ def breakdown(exp: Experiment, variant: str, log_path: Path, tmp: Path) -> dict[
     d, N, h = log.data, log.samples, exp.run.sample_time_s
     pc = time.perf_counter
     out = {}
+    warm_up_for(exp)  # the compiled kernels, as a run has them before its first tick
     gc.disable()
     try:
         plant = make_lockstep_plant(exp)
@@ -134,8 +123,8 @@ def breakdown(exp: Experiment, variant: str, log_path: Path, tmp: Path) -> dict[
             ctrl.applied(tau[k])
             spent += pc() - t0
         out["controller applied (the SPO's update)"] = spent / N
-        cols = [d[nm] for nm in LOGGED]
-        ee, ee_d = d["ee"], d["ee_d"]
+        # The loop's rows (LogWriter.write_row): the joint signals, then ee and ee_d.
+        rows = np.ascontiguousarray(np.hstack([d[nm] for nm in JOINT_SIGNALS] + [d["ee"], d["ee_d"]]))
         writer = LogWriter(
             tmp / f"replay-{exp.plant.type}.mcap",
             n_joints=log.n_joints,
@@ -146,7 +135,7 @@ def breakdown(exp: Experiment, variant: str, log_path: Path, tmp: Path) -> dict[
         )
         t0 = pc()
         for k in range(N):
-            writer.write(k, k * h, [c[k] for c in cols], ee[k], ee_d[k], h, 1e-5, 0.0, False)
+            writer.write_row(k, k * h, rows[k], h, 1e-5, 0.0, False)
         writer.finish("completed")
         out["log writer"] = (pc() - t0) / N
     finally:

@@ -165,7 +165,8 @@ def _control_step(
 ) -> None:
     """One period of :class:`SlidingModeController` for every joint (its docstring
     and the module's name the equations). ``pos``: the GL buffer's next column;
-    ``flags``: (started, torque limited); ``out`` = rows (e, s, u, tau)."""
+    ``flags``: (started, torque limited); ``out`` = rows (e, s, u, tau, x^1, x^2,
+    x^3, psi^), the order of the log's joint signals."""
     n = x.shape[0]
     started = flags[0] != 0
     # (16) with u of the last period; at t = 0 no period has passed, so the SPO
@@ -220,6 +221,10 @@ def _control_step(
         out[1, j] = s
         out[2, j] = u
         out[3, j] = tau
+        out[4, j] = spo_z[0, j]
+        out[5, j] = spo_z[1, j]
+        out[6, j] = spo_z[3, j]
+        out[7, j] = spo_z[2, j]
     pos[0] = p + 1
     flags[0] = 1
 
@@ -283,34 +288,32 @@ class SlidingModeController:
         par[_LIM] = gains.torque_limit
         self._par = par
         self._mem = np.zeros((3, n))
-        self._out = np.zeros((4, n))  # e, s, u, tau
         # [started, torque limited]: the first step starts the observer and the Caputo origins.
         self._flags = np.array([0, int(np.any(np.isfinite(gains.torque_limit)))], dtype=np.int64)
-        gl, spo_ = self._gl, self.spo
+        self.bind_output(np.zeros((8, n)))
+
+    def bind_output(self, out: NDArray[np.float64]) -> None:
+        """Write every step's diagnostics into ``out``, a C-contiguous (8, n) float64 array
+        whose rows are e, s, u, tau, x^1, x^2, x^3, psi^ (the log's order of these
+        signals): the run session passes the rows of its log row, so the step writes
+        them where the log reads them. :attr:`diag` becomes views of ``out``."""
+        if out.shape != (8, self.n) or out.dtype != np.float64 or not out.flags.c_contiguous:
+            raise ValueError(f"bind_output: expected a C-contiguous (8, {self.n}) float64 array")
+        gl, spo = self._gl, self.spo
         self._args = (
-            par,
+            self._par,
             self._mem,
             gl._w_past,
             gl._buf,
             gl._pos,
             self._flags,
             self.h,
-            spo_.par,
-            spo_.z,
-            spo_.u_slot,
-            self._out,
+            spo.par,
+            spo.z,
+            spo.u_slot,
+            out,
         )
-        out = self._out
-        self.diag = Diagnostics(
-            e=out[0],
-            s=out[1],
-            u=out[2],
-            tau=out[3],
-            x1_hat=spo_.x1_hat,
-            x2_hat=spo_.x2_hat,
-            x3_hat=spo_.x3_hat,
-            psi_hat=spo_.psi_hat,
-        )
+        self.diag = Diagnostics(*out)
 
     def reset(self) -> None:
         self._gl.reset()

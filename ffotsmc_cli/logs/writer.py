@@ -450,33 +450,24 @@ class LogWriter:
         # the length) and every constant byte are packed by two Structs per tick:
         # [message header, CDR header, k, t] ... [timing, overrun, message header, CDR
         # header, stamp]; the joint block and the JointState's names sit in between.
-        self._jbytes = 8 * n * len(JOINT_SIGNALS)
+        self._row_bytes = 8 * self.row_size
         tick_len = 4 + self.dtype.itemsize
         self._tick_record = 31 + tick_len  # 9 (opcode, length) + 22 (channel, seq, times) + payload
         self._pre = struct.Struct("<BQHIQQ4sQd")
         self._pre_const = (0x05, 22 + tick_len, self._cid)
         self._mid = struct.Struct("<dddBBQHIQQ4siI")
         self._mid_const = (0x05, 22 + self._js.size, self._js_cid)
-        self._no_ee = np.full(3, math.nan).tobytes()
         # Where x, xdot and tau (rows 0, 1 and 8 of JOINT_SIGNALS) sit in the joint block.
         self._rows = ((0, 8 * n), (8 * n, 16 * n), (64 * n, 72 * n))
         self._idx_tick = m.index[self._cid]
         self._idx_js = m.index[self._js_cid]
 
-    def _joint_bytes(self, joints: Sequence[Any]) -> bytes:
-        """The joint block for arrays that are not n float64 each (slow, converting path)."""
-        arr = np.concatenate([np.asarray(a, dtype=np.float64).reshape(-1) for a in joints])
-        if arr.size != len(JOINT_SIGNALS) * self.n:
-            raise ValueError(
-                f"expected {len(JOINT_SIGNALS)} arrays of {self.n} values, got {arr.size} values"
-            )
-        return arr.tobytes()
-
-    def _ee_bytes(self, ee: Any) -> bytes:
-        if ee is None:
-            return self._no_ee
-        raw = ee.tobytes() if isinstance(ee, np.ndarray) and ee.dtype == np.float64 else b""
-        return raw if len(raw) == 24 else np.asarray(ee, dtype=np.float64).reshape(3).tobytes()
+    @property
+    def row_size(self) -> int:
+        """Float64 values of one tick's row for :meth:`write_row`: the JOINT_SIGNALS
+        (n each, in order), then the end effector and its reference (3 each) when
+        the log has them."""
+        return self.n * len(JOINT_SIGNALS) + (6 if self.with_ee else 0)
 
     def write(
         self,
@@ -491,23 +482,45 @@ class LogWriter:
         overrun: bool,
         log_time_ns: int | None = None,
     ) -> None:
-        """Append one tick (both topics). ``joints`` are the JOINT_SIGNALS arrays, in order."""
-        # Fast path: n float64 per array, so the bytes can be joined without a numpy copy.
-        try:
-            jb = b"".join([a.tobytes() for a in joints])
-        except AttributeError:
-            jb = b""
-        if len(jb) != self._jbytes:
-            jb = self._joint_bytes(joints)
+        """Append one tick (both topics). ``joints`` are the JOINT_SIGNALS arrays, in
+        order; ``ee``, ``ee_d`` None or 3 values each (None is logged as NaN). Builds
+        the row of :meth:`write_row`, which the 2 ms loop fills in place instead."""
+        parts = [np.asarray(a, dtype=np.float64).reshape(-1) for a in joints]
+        if self.with_ee:
+            for e in (ee, ee_d):
+                e = np.full(3, math.nan) if e is None else np.asarray(e, dtype=np.float64).reshape(-1)
+                parts.append(e)
+        row = np.concatenate(parts) if parts else np.empty(0)
+        if row.size != self.row_size or (self.with_ee and (parts[-1].size != 3 or parts[-2].size != 3)):
+            raise ValueError(
+                f"expected {len(JOINT_SIGNALS)} arrays of {self.n} values"
+                + (" and two end-effector positions of 3" if self.with_ee else "")
+                + f", got {row.size} values"
+            )
+        self.write_row(k, t, row, period_s, compute_s, feedback_age_s, overrun, log_time_ns)
+
+    def write_row(
+        self,
+        k: int,
+        t: float,
+        row: NDArray[np.float64],
+        period_s: float,
+        compute_s: float,
+        feedback_age_s: float,
+        overrun: bool,
+        log_time_ns: int | None = None,
+    ) -> None:
+        """Append one tick (both topics) from its row (:attr:`row_size` contiguous float64:
+        the joint signals, then ee and ee_d): the loop's path, a few Python operations
+        per tick (``benchmarks/bench_log.py``)."""
+        rb = row.tobytes()
+        if len(rb) != self._row_bytes:
+            raise ValueError(f"a tick row has {self.row_size} float64 values, got {len(rb) // 8} bytes/8")
         ts = self._start_ns + round(t * 1e9) if log_time_ns is None else int(log_time_ns)
         seq = k & 0xFFFFFFFF
         sec, nsec = divmod(ts, 1_000_000_000)
         op, tick_len, cid = self._pre_const
         op2, js_len, js_cid = self._mid_const
-        if self.with_ee:
-            eeb, eedb = self._ee_bytes(ee), self._ee_bytes(ee_d)
-        else:
-            eeb = eedb = b""
         (a0, a1), (b0, b1), (c0, c1) = self._rows
         js = self._js
         m = self._mcap
@@ -520,9 +533,7 @@ class LogWriter:
         chunk += b"".join(
             (
                 self._pre.pack(op, tick_len, cid, seq, ts, ts, CDR_LE_HEADER, k, t),
-                jb,
-                eeb,
-                eedb,
+                rb,
                 self._mid.pack(
                     period_s,
                     compute_s,
@@ -539,11 +550,11 @@ class LogWriter:
                     nsec,
                 ),
                 js.prefix,
-                jb[a0:a1],
+                rb[a0:a1],
                 js.between,
-                jb[b0:b1],
+                rb[b0:b1],
                 js.between,
-                jb[c0:c1],
+                rb[c0:c1],
             )
         )
         self.samples += 1

@@ -67,8 +67,10 @@ def run_lockstep(session: Session, *, progress: bool | None = None) -> RunResult
     wall0 = perf()
     log, measure, apply, step, applied = session.log, plant.measure, plant.apply, ctrl.step, ctrl.applied
     end_effector = plant.end_effector
+    row_x, row_xdot, row_ee = session.row_x, session.row_xdot, session.row_ee
+    ee = row_ee if has_ee else None
     limits = run_limits(session.exp, plant)
-    check = limits.within()
+    check = limits.tick_check(errors, ref_ee, ee_err)
     try:
         # Overflow on the way to inf/NaN is detected below; numpy's warnings would
         # only clutter the one-line message the user gets.
@@ -77,14 +79,17 @@ def run_lockstep(session: Session, *, progress: bool | None = None) -> RunResult
                 if stop.requested:
                     status, reason = "interrupted", f"{stop.requested} after {k} samples"
                     break
-                # Copies: a plant's sensor buffers move on when it applies the torque.
+                # Into the log row (copies: a plant's sensor buffers move on when it applies the torque).
                 x, xdot = measure()
-                x, xdot = x.copy(), xdot.copy()
+                row_x[:] = x
+                row_xdot[:] = xdot
+                x, xdot = row_x, row_xdot
                 c0 = perf()
                 d = step(x, xdot, ref_x[k], ref_a[k])
                 compute = perf() - c0
-                ee = end_effector().copy() if has_ee else None
-                bad = check(x, xdot, d.tau, d.e)
+                if has_ee:
+                    row_ee[:] = end_effector()
+                bad = check(k, x, xdot, d.tau, d.e, ee)  # and errors[k], ee_err[k] for the tables
                 if bad:  # not finite, or [limits]: it no longer tracks
                     log(k, x, xdot, d, d.tau, ee, h, compute)
                     status = "diverged"
@@ -100,9 +105,6 @@ def run_lockstep(session: Session, *, progress: bool | None = None) -> RunResult
                     raise
                 applied(tau)
                 log(k, x, xdot, d, tau, ee, h, compute)
-                errors[k] = d.e
-                if ee_err is not None:
-                    np.subtract(ee, ref_ee[k], out=ee_err[k])
                 done = k + 1
                 if progress and k % 100 == 0:
                     bar.update(k)

@@ -64,12 +64,28 @@ NOT_FINITE, OUT_OF_LIMITS = 1, 2
 
 @kernel
 def _tick_check(
-    x: np.ndarray, xdot: np.ndarray, tau: np.ndarray, e: np.ndarray, bounds: np.ndarray
+    k: int,
+    x: np.ndarray,
+    xdot: np.ndarray,
+    tau: np.ndarray,
+    e: np.ndarray,
+    bounds: np.ndarray,
+    errors: np.ndarray,
+    ee: np.ndarray,
+    ee_ref: np.ndarray,
+    ee_errors: np.ndarray,
 ) -> int:
-    """0, NOT_FINITE or OUT_OF_LIMITS for one tick; ``bounds`` = rows (tracking bound,
+    """0, NOT_FINITE or OUT_OF_LIMITS for tick ``k``; ``bounds`` = rows (tracking bound,
     mid-range, half-range) per joint. NaN fails every comparison, so it is out of
-    the limits too, but non-finite is reported first."""
+    the limits too, but non-finite is reported first. Records the tick's errors for
+    the run's tables: ``errors[k] = e`` and, where ``ee_errors`` has rows,
+    ``ee_errors[k] = ee - ee_ref[k]``."""
     n = x.shape[0]
+    for j in range(n):
+        errors[k, j] = e[j]
+    if ee_errors.shape[0] > 0:
+        for i in range(3):
+            ee_errors[k, i] = ee[i] - ee_ref[k, i]
     for j in range(n):
         if not (math.isfinite(x[j]) and math.isfinite(xdot[j]) and math.isfinite(tau[j])):
             return NOT_FINITE
@@ -81,8 +97,8 @@ def _tick_check(
 
 @warm_up_with
 def _warm_up() -> None:
-    one = np.ones(1)
-    _tick_check(one, one, one, one, np.ones((3, 1)))
+    one, row3 = np.ones(1), np.ones((1, 3))
+    _tick_check(0, one, one, one, one, np.ones((3, 1)), np.ones((1, 1)), np.ones(3), row3, row3.copy())
 
 
 @dataclass
@@ -102,19 +118,30 @@ class RunLimits:
     acceleration_max: np.ndarray
     position_source: list[str]
 
-    def within(self) -> Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], int]:
-        """The per-tick test of a simulated run, ``check(x, xdot, tau, e)``: 0 when the
-        state and torque are finite, |e| is within the tracking bound and x within
+    def tick_check(
+        self, errors: np.ndarray, ee_ref: np.ndarray | None = None, ee_errors: np.ndarray | None = None
+    ) -> Callable[[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None], int]:
+        """The per-tick test of a simulated run, ``check(k, x, xdot, tau, e, ee)``: 0 when
+        the state and torque are finite, |e| is within the tracking bound and x within
         the position limits; :data:`NOT_FINITE` or :data:`OUT_OF_LIMITS` otherwise
-        (:meth:`violation` then says which joint). One compiled call
+        (:meth:`violation` then says which joint). It also records the tick's errors
+        for the run's tables: e into ``errors[k]`` (planned, n) and, with an end
+        effector, ee - ee_ref[k] into ``ee_errors[k]`` (planned, 3). One compiled call
         (:func:`_tick_check`), as the loop pays it every tick."""
         big = 1e300  # a one-sided limit as a finite range, so mid and half stay finite
         lo, hi = np.maximum(self.position_min, -big), np.minimum(self.position_max, big)
         mid, half = (lo + hi) / 2, (hi - lo) / 2
         bounds = np.ascontiguousarray(np.vstack([self.tracking_max, mid, half]))
+        no_ee = np.zeros(3)
+        if ee_errors is None:
+            ee_ref = ee_errors = np.zeros((0, 3))
 
-        def check(x: np.ndarray, xdot: np.ndarray, tau: np.ndarray, e: np.ndarray) -> int:
-            return _tick_check(x, xdot, tau, e, bounds)
+        def check(
+            k: int, x: np.ndarray, xdot: np.ndarray, tau: np.ndarray, e: np.ndarray, ee: np.ndarray | None
+        ) -> int:
+            return _tick_check(
+                k, x, xdot, tau, e, bounds, errors, no_ee if ee is None else ee, ee_ref, ee_errors
+            )
 
         return check
 

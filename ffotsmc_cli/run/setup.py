@@ -36,6 +36,7 @@ from ffotsmc_cli.control.observer import SPOGains
 from ffotsmc_cli.control.trajectory import ConstantReference, SineReference, Trajectory
 from ffotsmc_cli.jit import warm_up
 from ffotsmc_cli.logs import LogWriter, git_revision
+from ffotsmc_cli.logs.schema import JOINT_SIGNALS
 from ffotsmc_cli.plants.base import KINEMATICS, Plant, make_plant, plant_class
 from ffotsmc_cli.plants.perturbed import perturbed
 from ffotsmc_cli.run.inputs import attachments_for
@@ -294,6 +295,23 @@ class Session:
     def name(self) -> str:
         return self.exp.name
 
+    def __post_init__(self) -> None:
+        # The log row of the tick being written (LogWriter.write_row): the loop and the
+        # controller write into it where they can (row_x, row_xdot, row_ee and the
+        # controller's diagnostics, bound below), and log() fills in the rest.
+        n, w = self.plant.n_joints, self.writer
+        self.row = np.full(w.row_size, math.nan)
+        signals = self.row[: n * len(JOINT_SIGNALS)].reshape(len(JOINT_SIGNALS), n)
+        self.row_x, self.row_xdot, self._row_tau = signals[0], signals[1], signals[8]
+        self._row_ref, self._row_diag = signals[2:5], signals[5:13]
+        self.row_ee = self.row[n * len(JOINT_SIGNALS) :][:3] if w.with_ee else None
+        self._row_ee_d = self.row[n * len(JOINT_SIGNALS) :][3:6] if w.with_ee else None
+        self._ref3 = np.ascontiguousarray(np.stack([self.ref_x, self.ref_v, self.ref_a], axis=1))
+        self._bound: Diagnostics | None = None
+        if isinstance(self.controller, SlidingModeController):
+            self.controller.bind_output(self._row_diag)
+            self._bound = self.controller.diag
+
     def log(
         self,
         k: int,
@@ -308,32 +326,28 @@ class Session:
         overrun: bool = False,
         log_time_ns: int | None = None,
     ) -> None:
-        """Write tick k: state, reference, the controller's signals and the applied ``tau``."""
-        self.writer.write(
-            k,
-            k * self.h,
-            (
-                x,
-                xdot,
-                self.ref_x[k],
-                self.ref_v[k],
-                self.ref_a[k],
-                d.e,
-                d.s,
-                d.u,
-                tau,
-                d.x1_hat,
-                d.x2_hat,
-                d.x3_hat,
-                d.psi_hat,
-            ),
-            ee,
-            None if ee is None else self.ref_ee[k],
-            period_s,
-            compute_s,
-            feedback_age_s,
-            overrun,
-            log_time_ns,
+        """Write tick k: state, reference, the controller's signals and the applied ``tau``.
+
+        What the loop already wrote into :attr:`row` (x into ``row_x``, ee into
+        ``row_ee``, the bound controller's diagnostics) is not copied again. Call it
+        after the controller's ``applied``: the row's tau becomes the applied torque."""
+        if x is not self.row_x:
+            self.row_x[:] = x
+        if xdot is not self.row_xdot:
+            self.row_xdot[:] = xdot
+        self._row_ref[...] = self._ref3[k]
+        if d is not self._bound:
+            rd = self._row_diag
+            for i, a in enumerate((d.e, d.s, d.u, d.tau, d.x1_hat, d.x2_hat, d.x3_hat, d.psi_hat)):
+                rd[i] = a
+        if tau is not self._row_tau:
+            self._row_tau[:] = tau
+        if self.row_ee is not None:
+            if ee is not self.row_ee:
+                self.row_ee[:] = math.nan if ee is None else ee
+            self._row_ee_d[:] = self.ref_ee[k]
+        self.writer.write_row(
+            k, k * self.h, self.row, period_s, compute_s, feedback_age_s, overrun, log_time_ns
         )
         if self.topics is not None:
             self.topics.tick(k, x, self.ref_x[k], ee, None if ee is None else self.ref_ee[k])
