@@ -32,7 +32,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, TypeVar
 
+import math
+
 import numba
+import numpy as np
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -68,3 +71,18 @@ def warm_up() -> None:
         if fn not in _warm:
             fn()
             _warm.add(fn)
+
+
+@kernel
+def all_finite(a: np.ndarray) -> bool:
+    """Whether every value of the 1-D array ``a`` is finite (``np.isfinite(a).all()``
+    in one call, for checks made every tick)."""
+    for v in a:  # noqa: SIM110 - a loop is what numba compiles
+        if not math.isfinite(v):
+            return False
+    return True
+
+
+@warm_up_with
+def _warm_up() -> None:
+    all_finite(np.ones(1))

@@ -243,3 +243,22 @@ def test_trajectory_config_paths_are_relative_to_the_config(tmp_path):
     data["trajectory"]["file"] = "sub/missing.toml"
     with pytest.raises(ConfigError, match="trajectory.file: trajectory file not found"):
         parse_experiment(data, "x", tmp_path)
+
+
+def test_all_samples_at_once_equal_the_closed_form_of_each_piece():
+    """sample_many (the whole reference before a run, vectorised) against the quintic
+    of each piece evaluated directly (_eval), over the whole assembly task, before
+    its start and after its end (where it holds its end points at rest)."""
+    tr = load_waypoints(ASSEMBLY, 7)
+    ts = np.concatenate([[-0.5, 0.0], np.arange(1, 18750) * H, [tr.duration_s, tr.duration_s + 1.0]])
+    x, v, a = tr.sample_many(ts)
+    for k in range(0, ts.size, 97):
+        t = ts[k]
+        if t <= 0.0 or t >= tr.duration_s:
+            c, tau = (tr.coeffs[0], 0.0) if t <= 0.0 else (tr.coeffs[-1], tr.duration_s - tr.starts[-1])
+            want = (_eval(c, tau)[0], np.zeros(7), np.zeros(7))
+        else:
+            i = int(np.searchsorted(tr.starts, t, side="right")) - 1
+            want = _eval(tr.coeffs[i], t - tr.starts[i])
+        for got, exp in zip((x[k], v[k], a[k]), want, strict=True):
+            np.testing.assert_allclose(got, exp, rtol=1e-12, atol=1e-12)

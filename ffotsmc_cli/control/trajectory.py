@@ -186,12 +186,27 @@ class PiecewiseQuintic:
         return out[0], out[1], out[2]
 
     def sample_many(self, ts: NDArray[np.float64]) -> NDArray[np.float64]:
-        """(3, len(ts), n): x_d, xdot_d, xddot_d at every time in ``ts``."""
+        """(3, len(ts), n): x_d, xdot_d, xddot_d at every time in ``ts``, the polynomials
+        of :meth:`sample` evaluated for all times at once (a run samples its whole
+        reference before the loop; per sample, that took 0.2 s for the 37.5 s task)."""
         ts = np.asarray(ts, dtype=np.float64)
-        out = np.empty((3, ts.size, self.n_joints))
-        for k, t in enumerate(ts):
-            x, v, a = self.sample(float(t))
-            out[0, k], out[1, k], out[2, k] = x, v, a
+        starts = np.asarray(self.starts)
+        i = np.clip(np.searchsorted(starts, ts, side="right") - 1, 0, len(starts) - 1)
+        tau = ts - starts[i]
+        t2 = tau * tau
+        t3 = t2 * tau
+        t4 = t3 * tau
+        one, zero = np.ones_like(tau), np.zeros_like(tau)
+        basis = np.array(
+            [
+                [one, tau, t2, t3, t4, t4 * tau],
+                [zero, one, 2 * tau, 3 * t2, 4 * t3, 5 * t4],
+                [zero, zero, 2 * one, 6 * tau, 12 * t2, 20 * t3],
+            ]
+        )  # (3, 6, len(ts))
+        out = np.einsum("cpk,kpn->ckn", basis, self.coeffs[i])
+        out[:, ts <= 0.0] = self._start[:, None, :]
+        out[:, ts >= self.duration_s] = self._end[:, None, :]
         return out
 
 

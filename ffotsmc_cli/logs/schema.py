@@ -54,6 +54,8 @@ from typing import Any
 
 import numpy as np
 
+from ffotsmc_cli.jit import kernel, warm_up_with
+
 TICK_TOPIC = "/ffotsmc/tick"
 TICK_SCHEMA = "ffotsmc_msgs/msg/ControlTick"
 JOINT_STATE_TOPIC = "/joint_states"
@@ -298,6 +300,31 @@ class PointStampedEncoder:
         return bytes(buf)
 
 
+@kernel
+def _scatter_tf(
+    f64: np.ndarray,
+    vidx: np.ndarray,
+    values: np.ndarray,
+    u32: np.ndarray,
+    sidx: np.ndarray,
+    sec: int,
+    nsec: int,
+) -> None:
+    """TFMessageEncoder.encode's writes into the template: each transform's seven values
+    at its slots, each stamp's (sec, nsec)."""
+    for i in range(values.shape[0]):
+        for m in range(7):
+            f64[vidx[i, m]] = values[i, m]
+        u32[sidx[i]] = sec
+        u32[sidx[i] + 1] = nsec
+
+
+@warm_up_with
+def _warm_up() -> None:
+    enc = TFMessageEncoder([("a", "b")])
+    enc.encode(1, np.zeros((1, 3)), np.zeros((1, 4)))
+
+
 class TFMessageEncoder:
     """tf2_msgs/msg/TFMessage in CDR for a fixed list of (parent, child) frames.
 
@@ -332,9 +359,7 @@ class TFMessageEncoder:
         v = self._values
         v[:, :3] = translation
         v[:, 3:] = rotation
-        self._f64[self._vidx] = v
-        self._u32[self._sidx] = sec & 0xFFFFFFFF  # int32 sec, two's complement
-        self._u32[self._sidx + 1] = nsec
+        _scatter_tf(self._f64, self._vidx, v, self._u32, self._sidx, sec & 0xFFFFFFFF, nsec)  # int32 sec
         return bytes(self._buf)
 
 

@@ -122,6 +122,10 @@ def planned_samples(exp: C.Experiment, trajectory: Trajectory) -> int:
 
 def sample_reference(traj: Trajectory, samples: int, h: float) -> tuple[NDArray, NDArray, NDArray]:
     """x_d, xdot_d, xddot_d at t = k h for k < samples, each (samples, n)."""
+    many = getattr(traj, "sample_many", None)
+    if many is not None:  # all at once (PiecewiseQuintic)
+        out = many(np.arange(samples) * h)
+        return out[0], out[1], out[2]
     n = traj.n_joints
     out = np.empty((3, samples, n))
     for k in range(samples):

@@ -43,6 +43,7 @@ from ffotsmc_cli.logs.schema import (
     TFMessageEncoder,
     encode_string,
 )
+from ffotsmc_cli.jit import all_finite
 from ffotsmc_cli.viewer.urdf_kinematics import ArmKinematics, UrdfError, UrdfModel
 
 #: Rate of /tf and the end-effector points in the log (Hz).
@@ -125,13 +126,13 @@ class ArmMessages:
         """/tf, /end_effector/actual and /end_effector/desired at ``x`` (None if x is not
         finite: a diverged tick has no pose). An end effector that is None or not finite
         is the URDF's forward kinematics of x (x_d)."""
-        if not np.isfinite(x).all():
+        if not all_finite(x):
             return None
         kin, pt = self.kin, self._pt
         trans, rot = kin.joint_transforms(x)
-        if ee is None or not np.isfinite(ee).all():
+        if ee is None or not all_finite(ee):
             ee = kin.end_effector(x)
-        if ee_d is None or not np.isfinite(ee_d).all():
+        if ee_d is None or not all_finite(ee_d):
             ee_d = kin.end_effector(x_d)
         return self._tf.encode(stamp_ns, trans, rot), pt.encode(stamp_ns, ee), pt.encode(stamp_ns, ee_d)
 

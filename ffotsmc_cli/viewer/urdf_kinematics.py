@@ -31,6 +31,25 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from ffotsmc_cli.jit import kernel, warm_up_with
+
+
+@kernel
+def _rotations(
+    half: NDArray[np.float64], a0: NDArray[np.float64], a1: NDArray[np.float64], out: NDArray[np.float64]
+) -> None:
+    """out[i] = A1[i] sin(half[i]) + A0[i] cos(half[i]): joint i's rotation quaternion."""
+    for i in range(half.shape[0]):
+        s, c = math.sin(half[i]), math.cos(half[i])
+        for m in range(4):
+            out[i, m] = a1[i, m] * s + a0[i, m] * c
+
+
+@warm_up_with
+def _warm_up() -> None:
+    one = np.ones((1, 4))
+    _rotations(np.ones(1), one, one, one.copy())
+
 MOVABLE = ("revolute", "continuous", "prismatic")
 #: The frame name given to the end-effector point (the link's frame plus its offset).
 EE_FRAME = "ffotsmc_end_effector"
@@ -243,7 +262,8 @@ class ArmKinematics:
     def joint_transforms(self, x: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Parent -> child translation (n, 3) and rotation (n, 4) of the driven joints at ``x``."""
         half = 0.5 * x * self._revolute if self._any_prismatic else 0.5 * x
-        rot = self._a1 * np.sin(half)[:, None] + self._a0 * np.cos(half)[:, None]
+        rot = np.empty((half.shape[0], 4))
+        _rotations(np.ascontiguousarray(half, dtype=np.float64), self._a0, self._a1, rot)
         if not self._any_prismatic:
             return self._xyz, rot
         return self._xyz + self._slide * x[:, None], rot
