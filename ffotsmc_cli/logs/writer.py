@@ -152,6 +152,25 @@ _MSG_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence
 _MSG_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, record length, channel, entries' byte length
 
 
+def _tick_dtype(n: int, row_size: int, js: JointStateEncoder) -> np.dtype:
+    """One tick's two MCAP message records as a packed numpy dtype: ControlTick (message
+    header, CDR header, k, t, the row = joint signals + end effector, timing), then
+    JointState (message header, CDR header, stamp, names ..., position, velocity,
+    effort). Constant fields (opcodes, lengths, channel ids, the names) are void
+    fields filled once."""
+    return np.dtype(
+        [
+            ("op", "u1"), ("len", "<u8"), ("ch", "<u2"), ("seq", "<u4"), ("lt", "<u8"), ("pt", "<u8"),
+            ("cdr", "V4"), ("k", "<u8"), ("t", "<f8"), ("row", "<f8", (row_size,)),
+            ("period", "<f8"), ("compute", "<f8"), ("age", "<f8"), ("overrun", "u1"),
+            ("op2", "u1"), ("len2", "<u8"), ("ch2", "<u2"), ("seq2", "<u4"), ("lt2", "<u8"), ("pt2", "<u8"),
+            ("cdr2", "V4"), ("sec", "<i4"), ("nsec", "<u4"), ("prefix", f"V{len(js.prefix)}"),
+            ("pos", "<f8", (n,)), ("b1", f"V{len(js.between)}"), ("vel", "<f8", (n,)),
+            ("b2", f"V{len(js.between)}"), ("eff", "<f8", (n,)),
+        ]
+    )  # fmt: skip
+
+
 class _ChunkedMcap:
     """A chunked, indexed MCAP file written for a 2 ms loop.
 
@@ -185,6 +204,10 @@ class _ChunkedMcap:
         self.chunk_count = 0
         #: The chunk being filled, and per channel its index entries (ts, offset, ts, offset, ...).
         self.chunk = bytearray()
+        #: Set by the LogWriter: appends the ticks it holds back to the chunk (before it
+        #: is written), and how many bytes they will take.
+        self.before_finish: Any = None
+        self.pending_bytes: Any = lambda: 0
         self.index: dict[int, list[int]] = {}
         try:
             self._out.write(MCAP_MAGIC)
@@ -261,13 +284,15 @@ class _ChunkedMcap:
         self.index[channel_id] += (log_time, len(chunk))
         chunk += _MSG_HEAD.pack(0x05, 22 + len(data), channel_id, sequence, log_time, log_time)
         chunk += data
-        if len(chunk) >= self.chunk_size:
+        if len(chunk) + self.pending_bytes() >= self.chunk_size:
             self.finish_chunk()
 
     def finish_chunk(self) -> None:
         """Compress and write the chunk being filled, then its message indexes."""
         from mcap.records import Chunk, ChunkIndex
 
+        if self.before_finish is not None:
+            self.before_finish()
         records = bytes(self.chunk)
         if not records:
             return
@@ -446,21 +471,35 @@ class LogWriter:
         self.samples = 0
         self._next_k = 0  # one past the last sample index written, for the end record
         self._closed = False
-        # Both messages of a tick have a fixed size, so their record headers (which hold
-        # the length) and every constant byte are packed by two Structs per tick:
-        # [message header, CDR header, k, t] ... [timing, overrun, message header, CDR
-        # header, stamp]; the joint block and the JointState's names sit in between.
+        # Both messages of a tick have a fixed size and layout, so a tick is one record of
+        # a packed numpy dtype that spells the two MCAP message records byte for byte
+        # (_tick_dtype). The loop only stores the tick's row and numbers
+        # (write_row); the records of a chunk's ticks are filled column by column when
+        # the chunk is written (_flush_ticks), and every constant byte is in place from
+        # the start.
         self._row_bytes = 8 * self.row_size
+        self._block_dtype = _tick_dtype(n, self.row_size, self._js)
         tick_len = 4 + self.dtype.itemsize
         self._tick_record = 31 + tick_len  # 9 (opcode, length) + 22 (channel, seq, times) + payload
-        self._pre = struct.Struct("<BQHIQQ4sQd")
-        self._pre_const = (0x05, 22 + tick_len, self._cid)
-        self._mid = struct.Struct("<dddBBQHIQQ4siI")
-        self._mid_const = (0x05, 22 + self._js.size, self._js_cid)
-        # Where x, xdot and tau (rows 0, 1 and 8 of JOINT_SIGNALS) sit in the joint block.
-        self._rows = ((0, 8 * n), (8 * n, 16 * n), (64 * n, 72 * n))
+        self._pair = self._block_dtype.itemsize
+        cap = max(1, -(-int(chunk_size) // self._pair))  # ticks that fill a chunk
+        blk = self._block = np.zeros(cap, dtype=self._block_dtype)
+        blk["op"] = blk["op2"] = 0x05
+        blk["len"], blk["ch"] = 22 + tick_len, self._cid
+        blk["len2"], blk["ch2"] = 22 + self._js.size, self._js_cid
+        for name in ("cdr", "cdr2"):
+            blk[name] = np.frombuffer(CDR_LE_HEADER, dtype="V4")[0]
+        blk["prefix"] = np.frombuffer(self._js.prefix, dtype=f"V{len(self._js.prefix)}")[0]
+        blk["b1"] = blk["b2"] = np.frombuffer(self._js.between, dtype=f"V{len(self._js.between)}")[0]
+        self._rows_blk = np.empty((cap, self.row_size))
+        #: Per stored tick (k, log time ns, overrun, t, period, compute, feedback age):
+        #: a list append is the cheapest store a tick can make.
+        self._numbers: list[tuple[int, int, int, float, float, float, float]] = []
+        self._fill = 0
         self._idx_tick = m.index[self._cid]
         self._idx_js = m.index[self._js_cid]
+        m.before_finish = self._flush_ticks
+        m.pending_bytes = lambda: self._fill * self._pair
 
     @property
     def row_size(self) -> int:
@@ -513,55 +552,49 @@ class LogWriter:
         """Append one tick (both topics) from its row (:attr:`row_size` contiguous float64:
         the joint signals, then ee and ee_d): the loop's path, a few Python operations
         per tick (``benchmarks/bench_log.py``)."""
-        rb = row.tobytes()
-        if len(rb) != self._row_bytes:
-            raise ValueError(f"a tick row has {self.row_size} float64 values, got {len(rb) // 8} bytes/8")
+        i = self._fill
+        try:
+            self._rows_blk[i] = row
+        except ValueError:
+            raise ValueError(
+                f"a tick row has {self.row_size} float64 values, got shape {np.shape(row)}"
+            ) from None
         ts = self._start_ns + round(t * 1e9) if log_time_ns is None else int(log_time_ns)
-        seq = k & 0xFFFFFFFF
-        sec, nsec = divmod(ts, 1_000_000_000)
-        op, tick_len, cid = self._pre_const
-        op2, js_len, js_cid = self._mid_const
-        (a0, a1), (b0, b1), (c0, c1) = self._rows
-        js = self._js
-        m = self._mcap
-        chunk = m.chunk
-        off = len(chunk)
-        self._idx_tick += (ts, off)
-        self._idx_js += (ts, off + self._tick_record)
-        # Two MCAP message records: ControlTick, then JointState (position x, velocity
-        # xdot, effort tau), appended to the chunk in one piece.
-        chunk += b"".join(
-            (
-                self._pre.pack(op, tick_len, cid, seq, ts, ts, CDR_LE_HEADER, k, t),
-                rb,
-                self._mid.pack(
-                    period_s,
-                    compute_s,
-                    feedback_age_s,
-                    1 if overrun else 0,
-                    op2,
-                    js_len,
-                    js_cid,
-                    seq,
-                    ts,
-                    ts,
-                    CDR_LE_HEADER,
-                    sec,
-                    nsec,
-                ),
-                js.prefix,
-                rb[a0:a1],
-                js.between,
-                rb[b0:b1],
-                js.between,
-                rb[c0:c1],
-            )
-        )
+        self._numbers.append((k, ts, 1 if overrun else 0, t, period_s, compute_s, feedback_age_s))
+        self._fill = i + 1
         self.samples += 1
         self._next_k = k + 1
         self.last_time_ns = ts
-        if len(chunk) >= m.chunk_size:
+        m = self._mcap
+        if i + 1 == self._block.shape[0] or len(m.chunk) + (i + 1) * self._pair >= m.chunk_size:
             m.finish_chunk()
+
+    def _flush_ticks(self) -> None:
+        """The stored ticks into the chunk: their records filled column by column, then
+        their message index entries (the chunk's ``before_finish``)."""
+        c = self._fill
+        if not c:
+            return
+        b, rows, n = self._block[:c], self._rows_blk[:c], self.n
+        ints = np.array([v[:3] for v in self._numbers], dtype=np.int64)  # k, log time, overrun
+        flts = np.array([v[3:] for v in self._numbers], dtype=np.float64)  # t, period, compute, age
+        self._numbers.clear()
+        k, ts = ints[:, 0], ints[:, 1]
+        b["seq"] = b["seq2"] = k & 0xFFFFFFFF
+        b["lt"] = b["pt"] = b["lt2"] = b["pt2"] = ts
+        b["k"], b["t"] = k, flts[:, 0]
+        b["row"] = rows
+        b["period"], b["compute"], b["age"] = flts[:, 1], flts[:, 2], flts[:, 3]
+        b["overrun"] = ints[:, 2]
+        b["sec"], b["nsec"] = np.divmod(ts, 1_000_000_000)
+        # JointState: position x, velocity xdot, effort tau (rows 0, 1 and 8 of JOINT_SIGNALS)
+        b["pos"], b["vel"], b["eff"] = rows[:, :n], rows[:, n : 2 * n], rows[:, 8 * n : 9 * n]
+        chunk = self._mcap.chunk
+        off = len(chunk) + np.arange(c, dtype=np.int64) * self._pair
+        chunk += b.tobytes()
+        self._idx_tick += np.column_stack([ts, off]).ravel().tolist()
+        self._idx_js += np.column_stack([ts, off + self._tick_record]).ravel().tolist()
+        self._fill = 0
 
     def add_channel(
         self,
