@@ -64,11 +64,18 @@ ArmT = TypeVar("ArmT", bound="SimulatedArm")
 
 
 @kernel
-def _clip(tau: NDArray[np.float64], limit: NDArray[np.float64], out: NDArray[np.float64]) -> None:
-    """The drive: ``out`` = tau clipped to +-limit (NaN passes)."""
+def _clip(tau: NDArray[np.float64], limit: NDArray[np.float64], out: NDArray[np.float64]) -> bool:
+    """The drive: ``out`` = tau clipped to +-limit (NaN passes); whether any was clipped."""
+    clipped = False
     for j in range(tau.shape[0]):
         t, lim = tau[j], limit[j]
-        out[j] = lim if t > lim else (-lim if t < -lim else t)
+        if t > lim:
+            out[j], clipped = lim, True
+        elif t < -lim:
+            out[j], clipped = -lim, True
+        else:
+            out[j] = t
+    return clipped
 
 
 @kernel
@@ -306,14 +313,16 @@ class SimulatedArm(Plant):
 
     def _actuate(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
         """The drive: clip ``tau`` to the torque limit into ``_tau_joint``; return the
-        torque applied (NaN passes, so a diverging controller is seen as diverged).
+        torque applied (NaN passes, so a diverging controller is seen as diverged):
+        ``tau`` itself when nothing was clipped.
 
         With an external torque the joint torque is the drive's plus the external
         one, and only the drive's is returned (what the SPO (16) is told was applied)."""
         tc = self._tau_joint
         if self._ext is None:
-            _clip(tau, self._hi, tc)
-            return tc
+            # Unclipped, the torque applied is the one commanded: hand back the caller's
+            # own array, which tells the controller (``applied``) and the log so at once.
+            return tc if _clip(tau, self._hi, tc) else tau
         a = self._applied
         _clip(tau, self._hi, a)
         np.add(a, self._ext, out=tc)
