@@ -56,10 +56,17 @@ NAMES = [f"iiwa_joint_{j + 1}" for j in range(N)]
 META = {"name": "bench", "n_joints": str(N), "with_ee": "true", "joint_names": str(NAMES)}
 
 
-def signals(ticks: int) -> tuple[list, np.ndarray, np.ndarray, np.ndarray]:
+def signals(ticks: int) -> tuple[list, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per tick: the 13 joint-signal arrays, ee, ee_d, timing, and the same values as
+    the one row the 2 ms loop hands our writer (``LogWriter.write_row``: the loop and
+    the controller write the signals into it in place, so building it is not the
+    writer's cost)."""
     rng = np.random.default_rng(0)
     joints = [tuple(rng.standard_normal((len(JOINT_SIGNALS), N))) for _ in range(ticks)]
-    return joints, rng.standard_normal((ticks, 3)), rng.standard_normal((ticks, 3)), rng.random((ticks, 3))
+    ee, ee_d = rng.standard_normal((ticks, 3)), rng.standard_normal((ticks, 3))
+    timing = rng.random((ticks, 3))
+    rows = np.hstack([np.array(joints).reshape(ticks, -1), ee, ee_d])
+    return joints, ee, ee_d, timing, rows
 
 
 class OursTick:
@@ -70,8 +77,8 @@ class OursTick:
             path, n_joints=N, with_ee=True, metadata=META, config_text="", start_time_ns=0, chunk_size=CHUNK
         )
 
-    def tick(self, k, joints, ee, ee_d, timing) -> None:  # noqa: ANN001
-        self.w.write(k, k * H, joints, ee, ee_d, timing[0], timing[1], timing[2], False)
+    def tick(self, k, joints, ee, ee_d, timing, row) -> None:  # noqa: ANN001
+        self.w.write_row(k, k * H, row, timing[0], timing[1], timing[2], False)
 
     def close(self) -> None:
         self.w.finish("completed")
@@ -92,8 +99,8 @@ class OursFoxgloveTick(OursTick):
         kin = ArmKinematics(model, [j.name for j in model.movable()])
         self.topics = FoxgloveTopics(self.w, kin, round(1 / (TF_RATE_HZ * H)))
 
-    def tick(self, k, joints, ee, ee_d, timing) -> None:  # noqa: ANN001
-        self.w.write(k, k * H, joints, ee, ee_d, timing[0], timing[1], timing[2], False)
+    def tick(self, k, joints, ee, ee_d, timing, row) -> None:  # noqa: ANN001
+        self.w.write_row(k, k * H, row, timing[0], timing[1], timing[2], False)
         self.topics.tick(k, joints[0], joints[2], ee, ee_d)
 
 
@@ -115,7 +122,7 @@ class McapTick:
         self.head = struct.Struct("<4sQd")
         self.tail = struct.Struct("<dddB")
 
-    def tick(self, k, joints, ee, ee_d, timing) -> None:  # noqa: ANN001
+    def tick(self, k, joints, ee, ee_d, timing, row) -> None:  # noqa: ANN001, ARG002 - row: ours only
         jb = b"".join([a.tobytes() for a in joints])
         ts = round(k * H * 1e9)
         payload = b"".join(
@@ -145,7 +152,7 @@ WRITERS = {
 
 
 def run_once(cls, d: Path, data, tag: str) -> np.ndarray:  # noqa: ANN001
-    joints, ee, ee_d, timing = data
+    joints, ee, ee_d, timing, rows = data
     path = d / f"{tag}.mcap"
     w = cls(path)
     dt = np.empty(len(joints))
@@ -154,7 +161,7 @@ def run_once(cls, d: Path, data, tag: str) -> np.ndarray:  # noqa: ANN001
     try:
         for k in range(len(joints)):
             t0 = clock()
-            w.tick(k, joints[k], ee[k], ee_d[k], timing[k])
+            w.tick(k, joints[k], ee[k], ee_d[k], timing[k], rows[k])
             dt[k] = clock() - t0
     finally:
         gc.enable()
@@ -168,14 +175,14 @@ def killed_loss(cls, d: Path, data, at: int) -> tuple[int, int]:  # noqa: ANN001
     from mcap.records import Message
     from mcap.stream_reader import StreamReader
 
-    joints, ee, ee_d, timing = data
+    joints, ee, ee_d, timing, rows = data
     path = d / f"killed-{cls.__name__}-{at}.mcap"
     pid = os.fork()
     if pid == 0:  # the child: write, then die without any cleanup
         try:
             w = cls(path)
             for k in range(at):
-                w.tick(k, joints[k], ee[k], ee_d[k], timing[k])
+                w.tick(k, joints[k], ee[k], ee_d[k], timing[k], rows[k])
         finally:
             os.kill(os.getpid(), signal.SIGKILL)
     os.waitpid(pid, 0)

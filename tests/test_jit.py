@@ -50,8 +50,8 @@ def test_the_loop_compiles_nothing_after_the_warm_up(plant, tmp_path):
     exp, text = load_experiment(ROOT / "configs" / path, parse_overrides(sets))
     warm_up_for(exp)
     before = _signatures()
-    assert before["ffotsmc_cli.control.controller._control_step"] >= 1
-    assert before["ffotsmc_cli.run.safety._tick_check"] >= 1
+    assert before["ffotsmc_cli.control.controller.control_step"] >= 1
+    assert before["ffotsmc_cli.run.safety.check_tick"] >= 1
     res = run_experiment(exp, text, log_path=tmp_path / "run.mcap", progress=False)
     assert res.status == "completed", res.reason
     assert _signatures() == before
@@ -62,8 +62,8 @@ def test_nan_and_inf_pass_through_the_kernels_instead_of_raising():
     torque (the controller of eq. (27), the drive's clip), which the tick check
     reports, and nothing raises inside a kernel."""
     from ffotsmc_cli.control.controller import VARIANTS, Gains, SlidingModeController
-    from ffotsmc_cli.plants.arm_model import _clip
-    from ffotsmc_cli.run.safety import NOT_FINITE, OUT_OF_LIMITS, _tick_check
+    from ffotsmc_cli.plants.arm_model import drive_clip
+    from ffotsmc_cli.run.safety import NOT_FINITE, OUT_OF_LIMITS, check_tick
 
     one = np.ones(2)
     ctrl = SlidingModeController(VARIANTS["FFOTSMCSPO"], Gains(one, one, one, one, one, one, one), 0.002)
@@ -72,13 +72,13 @@ def test_nan_and_inf_pass_through_the_kernels_instead_of_raising():
     d = ctrl.step(np.array([0.1, np.inf]), np.zeros(2), np.zeros(2), np.zeros(2))
     assert not np.isfinite(d.tau[1])
     out = np.empty(3)
-    _clip(np.array([np.nan, 5.0, -5.0]), np.full(3, 2.0), out)
+    assert drive_clip(np.array([np.nan, 5.0, -5.0]), np.full(3, 2.0), out)
     assert np.isnan(out[0]) and out[1] == 2.0 and out[2] == -2.0
     bounds = np.array([[1.0, 1.0], [0.0, 0.0], [3.0, 3.0]])  # tracking bound, mid, half-range
     z, errors, no_ee = np.zeros(2), np.zeros((1, 2)), np.zeros((0, 3))
 
     def check(x, xdot, tau, e):
-        return _tick_check(0, x, xdot, tau, e, bounds, errors, np.zeros(3), no_ee, no_ee)
+        return check_tick(0, x, xdot, tau, e, bounds, errors, np.zeros(3), no_ee, no_ee)
 
     assert check(z, z, z, z) == 0
     assert check(z, z, np.array([0.0, np.nan]), z) == NOT_FINITE
@@ -96,3 +96,36 @@ def test_two_compares_started_in_the_same_second_get_their_own_folders(tmp_path)
     assert a != b and a.is_dir() and b.is_dir()
     assert b.name == "cfg-compare-20261217T000000Z-1"
     assert np.all([p.parent == tmp_path for p in (a, b)])
+
+
+@pytest.mark.parametrize("engine", ["sim-iiwa-mujoco/assembly.toml", "sim-iiwa/assembly.toml"])
+def test_the_compiled_arm_tick_writes_the_generic_loops_log_to_the_bit(engine, tmp_path):
+    """run/lockstep.py runs a simulated arm with the SPO controller as one compiled call
+    per tick (_arm_tick) instead of the generic loop's measure / step / check / apply /
+    applied / log. The same kernels in the same order: every logged signal, the end
+    effector and the MAE table are equal to the bit (only compute_s, a wall time,
+    differs), here with the torque limit cutting in (a limit below the gravity torque on joint 2) so that
+    the clipped path and the observer's applied input are exercised too."""
+    from ffotsmc_cli.logs import read_log
+    from ffotsmc_cli.run.lockstep import compiled_tick_parts, run_lockstep
+    from ffotsmc_cli.run.setup import prepare
+
+    sets = ["run.duration_s=1.0", "plant.actuator.torque_limit=[320, 33, 176, 176, 110, 40, 40]"]
+    exp, text = load_experiment(ROOT / "configs" / engine, parse_overrides(sets))
+    results, logs = [], []
+    for compiled in (True, False):
+        path = tmp_path / f"{compiled}.mcap"
+        session = prepare(exp, text, None, log_path=path)
+        assert (compiled_tick_parts(session) is not None) is True
+        results.append(run_lockstep(session, progress=False, compiled_tick=compiled))
+        logs.append(read_log(path))
+    a, b = logs
+    assert results[0].status == results[1].status == "completed"
+    assert results[0].mae == results[1].mae
+    clipped = np.abs(a.data["tau"][:, 1]) >= 33.0 - 1e-9
+    assert clipped.any(), "the limit never cut in: the test would not cover the clipped path"
+    assert set(a.data) == set(b.data)
+    for name in a.data:
+        if name == "compute_s":
+            continue
+        np.testing.assert_array_equal(a.data[name], b.data[name], err_msg=name)

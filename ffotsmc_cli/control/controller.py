@@ -146,7 +146,7 @@ _E0, _G0, _CX = range(3)
 
 
 @kernel
-def _control_step(
+def control_step(
     x: NDArray[np.float64],
     xdot: NDArray[np.float64],
     x_d: NDArray[np.float64],
@@ -230,7 +230,7 @@ def _control_step(
 
 
 @kernel
-def _applied(
+def applied_input(
     tau: NDArray[np.float64],
     commanded: NDArray[np.float64],
     par: NDArray[np.float64],
@@ -254,7 +254,7 @@ class SlidingModeController:
     law -k1 s - k2 sig(s)^r2 at order 2 - beta - alpha. Each output is
     h^-q f_now + the past part (:func:`gl_past`).
 
-    The step is one compiled call (:func:`_control_step`, ``ffotsmc_cli/jit.py``
+    The step is one compiled call (:func:`control_step`, ``ffotsmc_cli/jit.py``
     says why): the observer's update, then per joint the arithmetic of the
     module docstring in its order. ``benchmarks/bench_controller.py`` measures it.
     """
@@ -300,7 +300,9 @@ class SlidingModeController:
         if out.shape != (8, self.n) or out.dtype != np.float64 or not out.flags.c_contiguous:
             raise ValueError(f"bind_output: expected a C-contiguous (8, {self.n}) float64 array")
         gl, spo = self._gl, self.spo
-        self._args = (
+        #: What :func:`control_step` takes after (x, xdot, x_d, xddot_d), for a compiled
+        #: loop that calls it itself (``run/lockstep.py``).
+        self.kernel_args = (
             self._par,
             self._mem,
             gl._w_past,
@@ -331,7 +333,7 @@ class SlidingModeController:
 
         The returned :class:`Diagnostics` arrays are overwritten by the next step.
         """
-        _control_step(x, xdot, x_d, xddot_d, *self._args)
+        control_step(x, xdot, x_d, xddot_d, *self.kernel_args)
         return self.diag
 
     def applied(self, tau: NDArray[np.float64]) -> None:
@@ -343,7 +345,7 @@ class SlidingModeController:
         """
         d_tau = self.diag.tau
         if tau is not d_tau:
-            _applied(tau, d_tau, self._par, self._mem, self.spo.u_slot)
+            applied_input(tau, d_tau, self._par, self._mem, self.spo.u_slot)
 
 
 @warm_up_with

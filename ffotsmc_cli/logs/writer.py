@@ -28,7 +28,9 @@ Decisions
   (a file killed in it names no topics). Its cost per tick is what fails the
   rule: it builds a ``Message`` record object and serialises it field by field
   into a ``BytesIO`` per ``add_message``, two messages per tick, where this writer
-  does one struct pack and one append per tick. ``benchmarks/bench_log.py``
+  stores the tick's row and numbers (a copy and a list append) and writes a whole
+  chunk's tick records at once, column by column into a packed numpy record
+  array that spells both MCAP message records. ``benchmarks/bench_log.py``
   measures both (the numbers are in its output and in ``docs/viewing.md``).
   Every record other than the messages (header, schemas, chunks, indexes,
   summary, footer) is serialised by the ``mcap.records`` classes, so the file
@@ -176,7 +178,8 @@ class _ChunkedMcap:
 
     mcap's own ``Writer`` builds a record object and writes each field to a BytesIO
     per ``add_message`` (see the module docstring for why that is not used); here a
-    message is one struct pack and two appends to the chunk buffer. Everything else (header, schemas,
+    message of another topic is one struct pack and two appends to the chunk buffer
+    (the ticks come in whole blocks, ``LogWriter._flush_ticks``). Everything else (header, schemas,
     chunks, indexes, summary, footer) is serialised by the ``mcap.records``
     classes, so the file layout is the library's. Schemas and channels are
     written as top-level records at the start (allowed by the MCAP spec, and
@@ -279,7 +282,7 @@ class _ChunkedMcap:
         )
 
     def add(self, channel_id: int, log_time: int, sequence: int, data: bytes) -> None:
-        """Append one message (the loop inlines this; kept for other callers)."""
+        """Append one message of a topic other than the ticks (``write_raw``, ``add_topic``)."""
         chunk = self.chunk
         self.index[channel_id] += (log_time, len(chunk))
         chunk += _MSG_HEAD.pack(0x05, 22 + len(data), channel_id, sequence, log_time, log_time)

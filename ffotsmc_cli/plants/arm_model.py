@@ -64,7 +64,7 @@ ArmT = TypeVar("ArmT", bound="SimulatedArm")
 
 
 @kernel
-def _clip(tau: NDArray[np.float64], limit: NDArray[np.float64], out: NDArray[np.float64]) -> bool:
+def drive_clip(tau: NDArray[np.float64], limit: NDArray[np.float64], out: NDArray[np.float64]) -> bool:
     """The drive: ``out`` = tau clipped to +-limit (NaN passes); whether any was clipped."""
     clipped = False
     for j in range(tau.shape[0]):
@@ -79,10 +79,10 @@ def _clip(tau: NDArray[np.float64], limit: NDArray[np.float64], out: NDArray[np.
 
 
 @kernel
-def _encoder_sample(
+def encoder_sample(
     q: NDArray[np.float64],
     ee: NDArray[np.float64],
-    w: int,
+    pos: NDArray[np.int64],
     Q: NDArray[np.float64],
     V: NDArray[np.float64],
     E: NDArray[np.float64],
@@ -91,9 +91,13 @@ def _encoder_sample(
     inv_h: float,
     quantise: bool,
 ) -> None:
-    """The sensors into row ``w`` of the rings: encoder positions (quantised to whole
-    counts), their backward difference as the velocity, the true end effector."""
-    prev = w - 1 if w > 0 else Q.shape[0] - 1
+    """The sensors at the end of a period into the next row of the rings (``pos`` =
+    [newest row, samples taken], both moved on): encoder positions (quantised to
+    whole counts), their backward difference as the velocity, the true end effector."""
+    prev = pos[0]
+    w = prev + 1 if prev + 1 < Q.shape[0] else 0
+    pos[0] = w
+    pos[1] += 1
     for j in range(Q.shape[1]):
         qj = np.rint(q[j] * q_scale[j]) * q_step[j] if quantise else q[j]
         Q[w, j] = qj
@@ -102,11 +106,36 @@ def _encoder_sample(
         E[w, i] = ee[i]
 
 
+@kernel
+def encoder_read(
+    pos: NDArray[np.int64],
+    Q: NDArray[np.float64],
+    V: NDArray[np.float64],
+    E: NDArray[np.float64],
+    delays: NDArray[np.int64],
+    ee_delay: int,
+    x: NDArray[np.float64],
+    xdot: NDArray[np.float64],
+    ee: NDArray[np.float64],
+) -> None:
+    """What the controller sees now, into ``x``, ``xdot``, ``ee``: joint j's reading of
+    ``delays[j]`` periods ago, the end effector of ``ee_delay`` periods ago."""
+    w, L = pos[0], Q.shape[0]
+    for j in range(Q.shape[1]):
+        r = (w - delays[j]) % L
+        x[j] = Q[r, j]
+        xdot[j] = V[r, j]
+    r = (w - ee_delay) % L
+    for i in range(3):
+        ee[i] = E[r, i]
+
+
 @warm_up_with
 def _warm_up() -> None:
-    one, ring = np.ones(1), np.ones((2, 1))
-    _clip(one, one, one)
-    _encoder_sample(one, np.ones(3), 1, ring, ring.copy(), np.ones((2, 3)), one, one, 1.0, True)
+    one, ring, pos = np.ones(1), np.ones((2, 1)), np.zeros(2, dtype=np.int64)
+    drive_clip(one, one, one)
+    encoder_sample(one, np.ones(3), pos, ring, ring.copy(), np.ones((2, 3)), one, one, 1.0, True)
+    encoder_read(pos, ring, ring, np.ones((2, 3)), np.zeros(1, dtype=np.int64), 0, one, one, np.ones(3))
 
 
 def per_joint_array(value: ArrayLike, n: int, name: str, dtype: Any = np.float64) -> NDArray:
@@ -289,8 +318,8 @@ class SimulatedArm(Plant):
         self._rows = (np.arange(self._L)[:, None] - d[None, :]) % self._L
         self._read_row = [int(r) for r in self._rows[:, 0]]
         self._ee_row = [(w - self._ee_delay) % self._L for w in range(self._L)]
-        self._w = 0
-        self._k = 0
+        #: [newest ring row, samples taken]: an array, so that a compiled loop moves it on.
+        self._pos = np.zeros(2, dtype=np.int64)
 
     def _initial_position(self, initial_position: ArrayLike | None) -> NDArray[np.float64]:
         """q0 (rad, length n), refused with one line when outside the URDF limits."""
@@ -322,9 +351,9 @@ class SimulatedArm(Plant):
         if self._ext is None:
             # Unclipped, the torque applied is the one commanded: hand back the caller's
             # own array, which tells the controller (``applied``) and the log so at once.
-            return tc if _clip(tau, self._hi, tc) else tau
+            return tc if drive_clip(tau, self._hi, tc) else tau
         a = self._applied
-        _clip(tau, self._hi, a)
+        drive_clip(tau, self._hi, a)
         np.add(a, self._ext, out=tc)
         return a
 
@@ -356,8 +385,7 @@ class SimulatedArm(Plant):
 
     def _reset_sensors(self, q: Sequence[float] | NDArray[np.float64], ee: ArrayLike) -> None:
         """Fill the sensor history with the reading of the state (q, ee), at rest."""
-        self._k = 0
-        self._w = 0
+        self._pos[:] = 0
         self._quantised(q, self._Q_rows[0])
         self._Q[:] = self._Q_rows[0]
         self._V[:] = 0.0
@@ -373,13 +401,36 @@ class SimulatedArm(Plant):
 
     def _sample(self, q: Sequence[float] | NDArray[np.float64], ee: ArrayLike) -> None:
         """The sensors at the end of a period: encoder sample and end effector into the ring."""
-        self._k += 1
-        w = self._w = (self._w + 1) % self._L
         if type(q) is not np.ndarray or type(ee) is not np.ndarray:  # PyBullet's lists
             q, ee = np.asarray(q, dtype=np.float64), np.asarray(ee, dtype=np.float64)
-        _encoder_sample(
-            q, ee, w, self._Q, self._V, self._E, self._q_scale, self._q_step, self._inv_h, self._quantise
+        Q, V, E = self._Q, self._V, self._E
+        encoder_sample(q, ee, self._pos, Q, V, E, self._q_scale, self._q_step, self._inv_h, self._quantise)
+
+    @property
+    def _k(self) -> int:
+        """Samples taken since the reset (periods advanced)."""
+        return int(self._pos[1])
+
+    def compiled_parts(self) -> tuple[tuple[Any, ...], tuple[Any, ...]] | None:
+        """For a compiled lock-step tick (``run/lockstep.py``): the arguments of
+        :func:`encoder_sample` after (q, ee) and of :func:`encoder_read`, as one
+        tuple, and the drive's (limit, the engine's joint-torque array). None when the
+        drive does more than clip (an external torque is on)."""
+        if self._ext is not None:
+            return None
+        sense = (
+            self._pos,
+            self._Q,
+            self._V,
+            self._E,
+            self._q_scale,
+            self._q_step,
+            self._inv_h,
+            self._quantise,
+            self.delay_samples,
+            self._ee_delay,
         )
+        return sense, (self._hi, self._tau_joint)
 
     @abc.abstractmethod
     def _advance(self, tau_joint: NDArray[np.float64]) -> tuple[Any, Any]:
@@ -390,7 +441,7 @@ class SimulatedArm(Plant):
 
     def measure(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Encoder positions and velocities, delayed (arrays valid until ``apply``)."""
-        w = self._w
+        w = self._pos[0]
         if self._uniform_delay:
             r = self._read_row[w]
             return self._Q_rows[r], self._V_rows[r]
@@ -399,7 +450,7 @@ class SimulatedArm(Plant):
 
     def end_effector(self) -> NDArray[np.float64]:
         """True end-effector position (m) at the instant of the measurement."""
-        return self._E_rows[self._ee_row[self._w]]
+        return self._E_rows[self._ee_row[self._pos[0]]]
 
     def apply(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
         """Limit ``tau``, advance one period with it held, sample the sensors; return

@@ -15,11 +15,15 @@ from __future__ import annotations
 
 import sys
 import time
+from typing import Any
 
 import numpy as np
 
 from ffotsmc_cli.analysis.mae import mae_deg_mm, peak_deg_mm
-from ffotsmc_cli.run.safety import NOT_FINITE, run_limits
+from ffotsmc_cli.control.controller import applied_input, control_step
+from ffotsmc_cli.jit import kernel, warm_up_with
+from ffotsmc_cli.plants.arm_model import drive_clip, encoder_read, encoder_sample
+from ffotsmc_cli.run.safety import NOT_FINITE, check_tick, run_limits
 from ffotsmc_cli.run.setup import RunResult, Session, StopFlag
 
 
@@ -50,13 +54,91 @@ class _Progress:
             self._bar.stop()
 
 
-def run_lockstep(session: Session, *, progress: bool | None = None) -> RunResult:
-    """Run a prepared session on a lock-step plant, logging every tick; see the module docstring."""
-    plant, ctrl = session.plant, session.controller
-    h, planned, n = session.h, session.planned, plant.n_joints
-    ref_x, ref_a = session.ref_x, session.ref_a
+@kernel
+def _arm_tick(
+    k: int,
+    q: np.ndarray,
+    ee_true: np.ndarray,
+    sense: tuple,
+    ctrl: tuple,
+    check: tuple,
+    drive: tuple,
+    ref3: np.ndarray,
+    ref_ee: np.ndarray,
+    sig: np.ndarray,
+    row_ee: np.ndarray,
+    row_ee_d: np.ndarray,
+) -> int:
+    """Tick k of a simulated arm with the SPO controller, compiled whole: the steps of
+    the generic loop below in its order, through the same kernels, up to the
+    physics. The sensors take the state the engine reached at the end of the last
+    period (``q``, ``ee_true``; at k = 0 the reset filled them), the controller reads
+    them and the reference into the log row ``sig`` (JOINT_SIGNALS, n), the tick is
+    checked (and its errors recorded), and the drive clips the torque into the
+    engine's joint-torque array, the controller hearing of a clipped one. Returns
+    0, or the check's NOT_FINITE / OUT_OF_LIMITS (the torque is then not applied)."""
+    pos, Q, V, E, q_scale, q_step, inv_h, quantise, delays, ee_delay = sense
+    if k > 0:
+        encoder_sample(q, ee_true, pos, Q, V, E, q_scale, q_step, inv_h, quantise)
+    x, xdot = sig[0], sig[1]
+    encoder_read(pos, Q, V, E, delays, ee_delay, x, xdot, row_ee)
+    par, mem, w_past, buf, gl_pos, flags, h, spo_par, spo_z, u_slot, out = ctrl
+    control_step(
+        x, xdot, ref3[k, 0], ref3[k, 2], par, mem, w_past, buf, gl_pos, flags, h, spo_par, spo_z, u_slot, out
+    )
+    for i in range(3):
+        for j in range(x.shape[0]):
+            sig[2 + i, j] = ref3[k, i, j]
+        row_ee_d[i] = ref_ee[k, i]
+    bounds, errors, ee_errors = check
+    bad = check_tick(k, x, xdot, out[3], out[0], bounds, errors, row_ee, ref_ee, ee_errors)
+    if bad:
+        return bad
+    limit, tau_joint = drive
+    if drive_clip(out[3], limit, tau_joint):
+        applied_input(tau_joint, out[3], par, mem, u_slot)
+        for j in range(x.shape[0]):
+            out[3, j] = tau_joint[j]
+    return 0
+
+
+def compiled_tick_parts(session: Session) -> tuple[Any, Any] | None:
+    """The plant's and the controller's parts of :func:`_arm_tick`, or None where the
+    session is not a simulated arm (no external torque) driven by the SPO controller
+    writing into the log row; those run the generic loop."""
+    from ffotsmc_cli.plants.arm_model import SimulatedArm
+
+    plant = session.plant
+    if not isinstance(plant, SimulatedArm) or session.bound is None or session.row_ee is None:
+        return None
+    parts = plant.compiled_parts()
+    return None if parts is None else (parts, session.bound.kernel_args)
+
+
+@warm_up_with
+def _warm_up() -> None:
+    one, z3 = np.ones(1), np.zeros(3)
+    pos, ring, ering = np.zeros(2, dtype=np.int64), np.zeros((2, 1)), np.zeros((2, 3))
+    sense = (pos, ring, ring.copy(), ering, one, one, 1.0, True, np.zeros(1, dtype=np.int64), 0)
+    from ffotsmc_cli.control.controller import VARIANTS, Gains, SlidingModeController
+
+    ctrl = SlidingModeController(VARIANTS["FFOTSMCSPO"], Gains(one, one, one, one, one, one, one), 0.002)
+    sig = np.zeros((13, 1))
+    ctrl.bind_output(sig[5:13])
+    check = (np.ones((3, 1)), np.zeros((1, 1)), np.zeros((1, 3)))
+    _arm_tick(
+        0, one, z3, sense, ctrl.kernel_args, check, (one, one.copy()), np.zeros((1, 3, 1)), np.zeros((1, 3)),
+        sig, z3.copy(), z3.copy(),
+    )  # fmt: skip
+
+
+def run_lockstep(session: Session, *, progress: bool | None = None, compiled_tick: bool = True) -> RunResult:
+    """Run a prepared session on a lock-step plant, logging every tick; see the module docstring.
+
+    ``compiled_tick=False`` runs the generic loop where the compiled tick would run
+    (``tests/test_jit.py`` checks that both write the same log)."""
+    plant, planned, n = session.plant, session.planned, session.plant.n_joints
     has_ee = session.ref_ee is not None
-    ref_ee = session.ref_ee
     if progress is None:
         progress = sys.stderr.isatty()
     bar = _Progress(progress, planned, f"{session.name} {session.variant}")
@@ -65,52 +147,21 @@ def run_lockstep(session: Session, *, progress: bool | None = None) -> RunResult
     status, reason, done = "completed", "", 0
     perf = time.perf_counter
     wall0 = perf()
-    log, measure, apply, step, applied = session.log, plant.measure, plant.apply, ctrl.step, ctrl.applied
-    end_effector = plant.end_effector
-    row_x, row_xdot, row_ee = session.row_x, session.row_xdot, session.row_ee
-    ee = row_ee if has_ee else None
     limits = run_limits(session.exp, plant)
-    check = limits.tick_check(errors, ref_ee, ee_err)
+    compiled = compiled_tick_parts(session) if compiled_tick else None
+    count = [0]  # ticks done, for the exception paths
     try:
         # Overflow on the way to inf/NaN is detected below; numpy's warnings would
         # only clutter the one-line message the user gets.
         with StopFlag() as stop, np.errstate(over="ignore", invalid="ignore"):
-            for k in range(planned):
-                if stop.requested:
-                    status, reason = "interrupted", f"{stop.requested} after {k} samples"
-                    break
-                # Into the log row (copies: a plant's sensor buffers move on when it applies the torque).
-                x, xdot = measure()
-                row_x[:] = x
-                row_xdot[:] = xdot
-                x, xdot = row_x, row_xdot
-                c0 = perf()
-                d = step(x, xdot, ref_x[k], ref_a[k])
-                compute = perf() - c0
-                if has_ee:
-                    row_ee[:] = end_effector()
-                bad = check(k, x, xdot, d.tau, d.e, ee)  # and errors[k], ee_err[k] for the tables
-                if bad:  # not finite, or [limits]: it no longer tracks
-                    log(k, x, xdot, d, d.tau, ee, h, compute)
-                    status = "diverged"
-                    if bad == NOT_FINITE:
-                        reason = f"non-finite state or torque at sample {k} (t = {k * h:.3f} s)"
-                    else:
-                        reason = limits.violation(k, h, x, d.e)
-                    break
-                try:
-                    tau = apply(d.tau)
-                except BaseException:
-                    log(k, x, xdot, d, d.tau, ee, h, compute)  # as commanded: the plant failed on it
-                    raise
-                applied(tau)
-                log(k, x, xdot, d, tau, ee, h, compute)
-                done = k + 1
-                if progress and k % 100 == 0:
-                    bar.update(k)
+            ticks = _compiled_ticks if compiled is not None else _generic_ticks
+            status, reason = ticks(session, limits, compiled, errors, ee_err, stop, bar, progress, count)
+        done = count[0]
     except KeyboardInterrupt:
+        done = count[0]
         status, reason = "interrupted", f"KeyboardInterrupt after {done} samples"
     except BaseException as exc:
+        done = count[0]
         # Not a normal end: the log must not claim "completed" (and compare will
         # not rank it). The exception goes on to the CLI, which prints one line.
         status, reason = "crashed", f"{type(exc).__name__}: {exc} after {done} samples"
@@ -130,3 +181,109 @@ def run_lockstep(session: Session, *, progress: bool | None = None) -> RunResult
             plant.close()
     peak = peak_deg_mm(errors[:done], list(plant.revolute), None if ee_err is None else ee_err[:done])
     return session.result(status, reason, done, wall, mae, peak=peak)
+
+
+def _generic_ticks(
+    session: Session,
+    limits: Any,
+    _compiled: Any,
+    errors: np.ndarray,
+    ee_err: np.ndarray | None,
+    stop: StopFlag,
+    bar: _Progress,
+    progress: bool,
+    count: list[int],
+) -> tuple[str, str]:
+    """The loop for any lock-step plant and controller: measure, step, check, apply,
+    applied, log. Returns (status, reason); ``count[0]`` is the ticks done."""
+    plant, ctrl, h = session.plant, session.controller, session.h
+    ref_x, ref_a, has_ee = session.ref_x, session.ref_a, session.ref_ee is not None
+    log, measure, apply, step, applied = session.log, plant.measure, plant.apply, ctrl.step, ctrl.applied
+    end_effector, perf = plant.end_effector, time.perf_counter
+    row_x, row_xdot, row_ee = session.row_x, session.row_xdot, session.row_ee
+    ee = row_ee if has_ee else None
+    check = limits.tick_check(errors, session.ref_ee, ee_err)
+    for k in range(session.planned):
+        if stop.requested:
+            return "interrupted", f"{stop.requested} after {k} samples"
+        # Into the log row (copies: a plant's sensor buffers move on when it applies the torque).
+        x, xdot = measure()
+        row_x[:] = x
+        row_xdot[:] = xdot
+        x, xdot = row_x, row_xdot
+        c0 = perf()
+        d = step(x, xdot, ref_x[k], ref_a[k])
+        compute = perf() - c0
+        if has_ee:
+            row_ee[:] = end_effector()
+        bad = check(k, x, xdot, d.tau, d.e, ee)  # and errors[k], ee_err[k] for the tables
+        if bad:  # not finite, or [limits]: it no longer tracks
+            log(k, x, xdot, d, d.tau, ee, h, compute)
+            return "diverged", _why_diverged(bad, k, h, limits, x, d.e)
+        try:
+            tau = apply(d.tau)
+        except BaseException:
+            log(k, x, xdot, d, d.tau, ee, h, compute)  # as commanded: the plant failed on it
+            raise
+        applied(tau)
+        log(k, x, xdot, d, tau, ee, h, compute)
+        count[0] = k + 1
+        if progress and k % 100 == 0:
+            bar.update(k)
+    return "completed", ""
+
+
+def _compiled_ticks(
+    session: Session,
+    limits: Any,
+    compiled: Any,
+    errors: np.ndarray,
+    ee_err: np.ndarray | None,
+    stop: StopFlag,
+    bar: _Progress,
+    progress: bool,
+    count: list[int],
+) -> tuple[str, str]:
+    """The same loop for a simulated arm and the SPO controller: per tick one compiled
+    call (:func:`_arm_tick`: sensors, controller, check, drive), the record, the
+    physics. ``compute_s`` is then the compiled call's time (sensors and drive
+    included)."""
+    (sense, drive), ctrl_args = compiled
+    plant, h, n = session.plant, session.h, session.plant.n_joints
+    bounds, errors, ee_ref, ee_errors = limits.check_args(errors, session.ref_ee, ee_err)
+    check = (bounds, errors, ee_errors)
+    sig, row_ee, row_ee_d, ref3, row = (
+        session.row_signals,
+        session.row_ee,
+        session.row_ee_d,
+        session.ref3,
+        session.row,
+    )
+    write_row, after_tick, advance = session.writer.write_row, session.after_tick, plant._advance
+    tau_joint, diag, perf, tick = drive[1], session.bound.diag, time.perf_counter, _arm_tick
+    q, ee_true = np.zeros(n), np.zeros(3)  # not read at k = 0: the reset filled the sensors
+    ndarray, asarray = np.ndarray, np.asarray
+    for k in range(session.planned):
+        if stop.requested:
+            return "interrupted", f"{stop.requested} after {k} samples"
+        c0 = perf()
+        bad = tick(k, q, ee_true, sense, ctrl_args, check, drive, ref3, ee_ref, sig, row_ee, row_ee_d)
+        compute = perf() - c0
+        write_row(k, k * h, row, h, compute, 0.0, False)
+        if after_tick is not None:
+            after_tick(k, sig[0], diag, sig[8], row_ee, h, compute, 0.0)
+        if bad:
+            return "diverged", _why_diverged(bad, k, h, limits, sig[0], sig[5])
+        q, ee_true = advance(tau_joint)
+        if type(q) is not ndarray or type(ee_true) is not ndarray:  # PyBullet's lists
+            q, ee_true = asarray(q, dtype=np.float64), asarray(ee_true, dtype=np.float64)
+        count[0] = k + 1
+        if progress and k % 100 == 0:
+            bar.update(k)
+    return "completed", ""
+
+
+def _why_diverged(bad: int, k: int, h: float, limits: Any, x: np.ndarray, e: np.ndarray) -> str:
+    if bad == NOT_FINITE:
+        return f"non-finite state or torque at sample {k} (t = {k * h:.3f} s)"
+    return limits.violation(k, h, x, e)

@@ -63,7 +63,7 @@ NOT_FINITE, OUT_OF_LIMITS = 1, 2
 
 
 @kernel
-def _tick_check(
+def check_tick(
     k: int,
     x: np.ndarray,
     xdot: np.ndarray,
@@ -98,7 +98,7 @@ def _tick_check(
 @warm_up_with
 def _warm_up() -> None:
     one, row3 = np.ones(1), np.ones((1, 3))
-    _tick_check(0, one, one, one, one, np.ones((3, 1)), np.ones((1, 1)), np.ones(3), row3, row3.copy())
+    check_tick(0, one, one, one, one, np.ones((3, 1)), np.ones((1, 1)), np.ones(3), row3, row3.copy())
 
 
 @dataclass
@@ -127,23 +127,29 @@ class RunLimits:
         (:meth:`violation` then says which joint). It also records the tick's errors
         for the run's tables: e into ``errors[k]`` (planned, n) and, with an end
         effector, ee - ee_ref[k] into ``ee_errors[k]`` (planned, 3). One compiled call
-        (:func:`_tick_check`), as the loop pays it every tick."""
-        big = 1e300  # a one-sided limit as a finite range, so mid and half stay finite
-        lo, hi = np.maximum(self.position_min, -big), np.minimum(self.position_max, big)
-        mid, half = (lo + hi) / 2, (hi - lo) / 2
-        bounds = np.ascontiguousarray(np.vstack([self.tracking_max, mid, half]))
+        (:func:`check_tick`), as the loop pays it every tick."""
+        bounds, errors, ee_ref, ee_errors = self.check_args(errors, ee_ref, ee_errors)
         no_ee = np.zeros(3)
-        if ee_errors is None:
-            ee_ref = ee_errors = np.zeros((0, 3))
 
         def check(
             k: int, x: np.ndarray, xdot: np.ndarray, tau: np.ndarray, e: np.ndarray, ee: np.ndarray | None
         ) -> int:
-            return _tick_check(
-                k, x, xdot, tau, e, bounds, errors, no_ee if ee is None else ee, ee_ref, ee_errors
-            )
+            ee = no_ee if ee is None else ee
+            return check_tick(k, x, xdot, tau, e, bounds, errors, ee, ee_ref, ee_errors)
 
         return check
+
+    def check_args(
+        self, errors: np.ndarray, ee_ref: np.ndarray | None = None, ee_errors: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(bounds, errors, ee_ref, ee_errors) for :func:`check_tick` (see :meth:`tick_check`)."""
+        big = 1e300  # a one-sided limit as a finite range, so mid and half stay finite
+        lo, hi = np.maximum(self.position_min, -big), np.minimum(self.position_max, big)
+        mid, half = (lo + hi) / 2, (hi - lo) / 2
+        bounds = np.ascontiguousarray(np.vstack([self.tracking_max, mid, half]))
+        if ee_errors is None or ee_ref is None:
+            ee_ref = ee_errors = np.zeros((0, 3))
+        return bounds, errors, ee_ref, ee_errors
 
     def violation(self, k: int, h: float, x: np.ndarray, e: np.ndarray) -> str:
         """Why tick k breaks the limits ("" when it does not): |e| above the tracking

@@ -148,7 +148,9 @@ def warm_up_for(exp: C.Experiment) -> None:
     """Compile or load, in this process, every kernel a run of ``exp`` uses
     (``ffotsmc_cli/jit.py``): a process that forks run workers calls it first, so that
     each worker inherits them instead of loading them again."""
-    import ffotsmc_cli.run.safety  # noqa: F401 - its kernel: the per-tick check
+    import ffotsmc_cli.run.lockstep  # noqa: F401 - the compiled arm tick
+    import ffotsmc_cli.run.safety  # noqa: F401 - the per-tick check
+    import ffotsmc_cli.viewer.foxglove_topics  # noqa: F401 - the log's /tf
 
     _plant_class(exp)  # imports the plant's module, with its kernels
     warm_up()
@@ -305,16 +307,23 @@ class Session:
         # controller's diagnostics, bound below), and log() fills in the rest.
         n, w = self.plant.n_joints, self.writer
         self.row = np.full(w.row_size, math.nan)
-        signals = self.row[: n * len(JOINT_SIGNALS)].reshape(len(JOINT_SIGNALS), n)
+        #: The row's joint signals (JOINT_SIGNALS, n), its end effector and reference (3 each).
+        self.row_signals = signals = self.row[: n * len(JOINT_SIGNALS)].reshape(len(JOINT_SIGNALS), n)
         self.row_x, self.row_xdot, self._row_tau = signals[0], signals[1], signals[8]
         self._row_ref, self._row_diag = signals[2:5], signals[5:13]
         self.row_ee = self.row[n * len(JOINT_SIGNALS) :][:3] if w.with_ee else None
-        self._row_ee_d = self.row[n * len(JOINT_SIGNALS) :][3:6] if w.with_ee else None
-        self._ref3 = np.ascontiguousarray(np.stack([self.ref_x, self.ref_v, self.ref_a], axis=1))
+        self.row_ee_d = self.row[n * len(JOINT_SIGNALS) :][3:6] if w.with_ee else None
+        #: (planned, 3, n): x_d, xdot_d, xddot_d per tick, as the row holds them.
+        self.ref3 = np.ascontiguousarray(np.stack([self.ref_x, self.ref_v, self.ref_a], axis=1))
+        #: The controller whose diagnostics are written straight into the row (else None).
+        self.bound: SlidingModeController | None = None
         self._bound: Diagnostics | None = None
         if isinstance(self.controller, SlidingModeController):
             self.controller.bind_output(self._row_diag)
             self._bound = self.controller.diag
+            self.bound = self.controller
+        #: Called after each tick's record (topics, live view), or None when there is neither.
+        self.after_tick = self._after_tick if (self.topics is not None or self.view is not None) else None
 
     def log(
         self,
@@ -339,7 +348,7 @@ class Session:
             self.row_x[:] = x
         if xdot is not self.row_xdot:
             self.row_xdot[:] = xdot
-        self._row_ref[...] = self._ref3[k]
+        self._row_ref[...] = self.ref3[k]
         if d is not self._bound:
             rd = self._row_diag
             for i, a in enumerate((d.e, d.s, d.u, d.tau, d.x1_hat, d.x2_hat, d.x3_hat, d.psi_hat)):
@@ -349,10 +358,25 @@ class Session:
         if self.row_ee is not None:
             if ee is not self.row_ee:
                 self.row_ee[:] = math.nan if ee is None else ee
-            self._row_ee_d[:] = self.ref_ee[k]
+            self.row_ee_d[:] = self.ref_ee[k]
         self.writer.write_row(
             k, k * self.h, self.row, period_s, compute_s, feedback_age_s, overrun, log_time_ns
         )
+        if self.after_tick is not None:
+            self.after_tick(k, x, d, tau, ee, period_s, compute_s, feedback_age_s)
+
+    def _after_tick(
+        self,
+        k: int,
+        x: NDArray[np.float64],
+        d: Diagnostics,
+        tau: NDArray[np.float64],
+        ee: NDArray[np.float64] | None,
+        period_s: float,
+        compute_s: float,
+        feedback_age_s: float,
+    ) -> None:
+        """What follows a tick's record: the log's Foxglove topics and the live view."""
         if self.topics is not None:
             self.topics.tick(k, x, self.ref_x[k], ee, None if ee is None else self.ref_ee[k])
         if self.view is not None:
