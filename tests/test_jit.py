@@ -20,9 +20,7 @@ from numba.core.dispatcher import Dispatcher
 from conftest import ROOT
 from ffotsmc_cli.config import load_experiment
 from ffotsmc_cli.config.overrides import parse_overrides
-from ffotsmc_cli.run import run_experiment
 from ffotsmc_cli.run.compare import _claim_folder
-from ffotsmc_cli.run.setup import warm_up_for
 
 CONFIGS = {
     "mujoco": ("sim-iiwa-mujoco/assembly.toml", ["run.duration_s=0.2"]),
@@ -45,14 +43,23 @@ def _signatures() -> dict[str, int]:
 
 
 @pytest.mark.parametrize("plant", list(CONFIGS))
-def test_the_loop_compiles_nothing_after_the_warm_up(plant, tmp_path):
+def test_the_loop_compiles_nothing_after_prepare(plant, tmp_path):
+    """prepare() warms up every kernel the run will call, in the loop's thread and,
+    for the emulated CAN arm, in the emulator's (which steps its PyBullet arm on its
+    own thread while the loop runs)."""
+    from ffotsmc_cli.plants.base import plant_class
+    from ffotsmc_cli.run.lockstep import run_lockstep
+    from ffotsmc_cli.run.realtime import run_realtime
+    from ffotsmc_cli.run.setup import prepare
+
     path, sets = CONFIGS[plant]
     exp, text = load_experiment(ROOT / "configs" / path, parse_overrides(sets))
-    warm_up_for(exp)
+    session = prepare(exp, text, None, log_path=tmp_path / "run.mcap")
     before = _signatures()
     assert before["ffotsmc_cli.control.controller.control_step"] >= 1
     assert before["ffotsmc_cli.run.safety.check_tick"] >= 1
-    res = run_experiment(exp, text, log_path=tmp_path / "run.mcap", progress=False)
+    loop = run_realtime if plant_class(exp.plant.type).clock == "wall" else run_lockstep
+    res = loop(session, progress=False)
     assert res.status == "completed", res.reason
     assert _signatures() == before
 

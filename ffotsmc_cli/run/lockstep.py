@@ -9,6 +9,16 @@ tracking ("diverged": |e| above ``limits.tracking_error_max`` or x outside the
 position limits, ``run/safety.py``), or on an exception ("crashed", never
 ranked). The log is closed properly in every case, so it is valid up to the last
 tick.
+
+Two forms of the same tick. A simulated arm (``plants/arm_model.py``, no external
+torque) driven by the SPO controller runs each tick as one compiled call,
+:func:`_arm_tick` (sensors, controller, check, drive), then the record and the
+engine's physics step; any other plant or controller runs the generic loop of
+Python calls through the ``Plant`` and controller interfaces. Both call the same
+kernels in the same order and write the same log to the bit
+(``tests/test_jit.py``); the compiled form exists because, on a 7-joint arm,
+Python's cost per call decides the speed (``ffotsmc_cli/jit.py``,
+``benchmarks/bench_sim7.py``).
 """
 
 from __future__ import annotations

@@ -456,7 +456,6 @@ def prepare(
         plant = perturbed(plant, exp.perturbation)  # on failure the plant itself is closed below
         plant.connect()
         check_reference_limits(run_limits(exp, plant), ref_x, ref_v, ref_a, h)  # and the plant's
-        warm_up()  # every compiled kernel ready before the first tick (ffotsmc_cli/jit.py)
         ref_ee = plant.forward_kinematics(ref_x) if KINEMATICS in plant.capabilities else None
         meta = run_metadata(exp, variant, plant, planned, config_label)
         attachments, inputs = attachments_for(exp)
@@ -475,6 +474,7 @@ def prepare(
             attachments=attachments,
         )
         topics, note = _foxglove_topics(writer, meta, plant, h)
+        warm_up_for(exp)  # every compiled kernel ready before the first tick (ffotsmc_cli/jit.py)
     except BaseException as exc:
         if writer is not None:  # the Foxglove topics failed (a write error): the file says so
             writer.finish("crashed", f"setup: {type(exc).__name__}: {exc}")

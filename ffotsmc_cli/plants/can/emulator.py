@@ -81,10 +81,19 @@ MAX_CATCH_UP = 20
 
 
 def make_sim_backend(em: EmulatorConfig, n: int, h: float) -> Plant:
-    """The simulated arm behind the emulator: eq. (36) per joint, or a lock-step plant."""
+    """The simulated arm behind the emulator: eq. (36) per joint, or a lock-step plant.
+
+    Its compiled kernels are loaded here, in the thread that builds it: loaded on
+    the emulator thread's first step instead, they would hold the interpreter for
+    up to half a second while the control loop runs (``ffotsmc_cli/jit.py``)."""
+    from ffotsmc_cli.jit import warm_up
+
     if isinstance(em.plant, DecoupledPlantConfig):
-        return SisoPlant.decoupled(em.plant, n, h)
-    return make_plant(em.plant, h)
+        plant = SisoPlant.decoupled(em.plant, n, h)
+    else:
+        plant = make_plant(em.plant, h)
+    warm_up()
+    return plant
 
 
 @dataclass
