@@ -15,7 +15,8 @@ ratio survives a machine that other work slows down:
 2. per engine, the per-tick cost of each part replayed alone from the run's log
    (plant, controller, log writer) and the loop around them;
 3. ``ffotsmc compare CONFIG --variants all`` on each config, process start to
-   exit (target <= 3 s on 2 cores);
+   exit (target <= 3 s on 2 cores), MuJoCo's also with ``--jobs 5``, and
+   ``ffotsmc validate`` of it: the start-up every command pays;
 4. ``ffotsmc run`` of the MuJoCo config against the default run (PyBullet),
    process start to exit (target: MuJoCo < 0.7x).
 
@@ -209,9 +210,15 @@ def main() -> None:
         print(f"\nprocess start to exit, best of {args.repeats} (wall s, CPU s)")
         every = ["--variants", "all", "--format", "json", "--log-dir", str(tmp)]
         commands = {f"compare {engine}": ["compare", str(path), *every] for engine, path in CONFIGS.items()}
+        # The same with all five runs at once (5 runs on 2 cores are 3 rounds of 2 workers),
+        # and what every command pays before its first run (imports, config: `validate`).
+        commands["compare mujoco --jobs 5"] = ["compare", str(CONFIGS["mujoco"]), *every, "--jobs", "5"]
+        commands["validate mujoco (start-up)"] = ["validate", str(CONFIGS["mujoco"])]
         times = process_times(commands, args.repeats)
         for key, (wall, cpu) in times.items():
-            print(f"  {key + ' --variants all':35s} {wall:6.2f} {cpu:6.2f}   (target <= 3 s wall)")
+            label = key if "--jobs" in key or "validate" in key else key + " --variants all"
+            target = "" if "validate" in key else "   (target <= 3 s wall)"
+            print(f"  {label:35s} {wall:6.2f} {cpu:6.2f}{target}")
         log = ["-q", "--force", "--log", str(tmp / "run.mcap")]
         commands = {
             "run sim-iiwa-mujoco/assembly": ["run", str(CONFIGS["mujoco"]), *log],
