@@ -136,3 +136,37 @@ def test_the_compiled_arm_tick_writes_the_generic_loops_log_to_the_bit(engine, t
         if name == "compute_s":
             continue
         np.testing.assert_array_equal(a.data[name], b.data[name], err_msg=name)
+
+
+def test_the_compiled_arm_messages_are_the_encoders_bytes():
+    """The log's /tf and end-effector points of a revolute arm come from one compiled
+    fill of their templates (foxglove_topics._fill_arm_messages); they must be the
+    bytes of ArmKinematics.joint_transforms through TFMessageEncoder and of
+    PointStampedEncoder, at any pose; non-finite input takes the Python path."""
+    import pybullet_data
+
+    from ffotsmc_cli.logs.schema import PointStampedEncoder, TFMessageEncoder
+    from ffotsmc_cli.viewer.foxglove_topics import ArmMessages
+    from ffotsmc_cli.viewer.urdf_kinematics import ArmKinematics, UrdfModel
+
+    from pathlib import Path
+
+    model = UrdfModel.from_file(Path(pybullet_data.getDataPath()) / "kuka_iiwa" / "model.urdf")
+    kin = ArmKinematics(model, [j.name for j in model.movable()])
+    arm = ArmMessages(kin)
+    assert arm._fast is not None  # the iiwa is all revolute: the compiled path is taken
+    tf = TFMessageEncoder([(j.parent, j.child) for j in kin.driven])
+    pt = PointStampedEncoder(model.root)
+    rng = np.random.default_rng(3)
+    for i in range(50):
+        x, x_d = rng.uniform(-2.5, 2.5, 7), rng.uniform(-2.5, 2.5, 7)
+        ee, ee_d = rng.standard_normal(3), rng.standard_normal(3)
+        stamp = 1_765_000_000_000_000_000 + i * 20_000_000 + 123
+        trans, rot = kin.joint_transforms(x)
+        want = (tf.encode(stamp, trans, rot), pt.encode(stamp, ee), pt.encode(stamp, ee_d))
+        assert arm.tick(stamp, x, x_d, ee, ee_d) == want
+    ee[1] = np.nan  # the end effector from the URDF's kinematics instead: the Python path
+    got = arm.tick(stamp, x, x_d, ee, ee_d)
+    assert got is not None and got[1] == pt.encode(stamp, kin.end_effector(x))
+    x[0] = np.inf
+    assert arm.tick(stamp, x, x_d, ee_d, ee_d) is None

@@ -292,6 +292,20 @@ class PointStampedEncoder:
         self._t = t
         (self._so, self._ss), (self._po, self._ps) = t.slots
 
+    @property
+    def buffer(self) -> bytearray:
+        """The message template that :meth:`encode` fills (and a compiled caller, through
+        :meth:`views`); ``bytes(buffer)`` is the message."""
+        return self._t.buf
+
+    def views(self) -> tuple[np.ndarray, np.ndarray]:
+        """numpy views of the template's stamp (sec, nsec as uint32) and point (3 float64)."""
+        buf = self._t.buf
+        return (
+            np.frombuffer(buf, dtype="<u4", count=2, offset=self._so),
+            np.frombuffer(buf, dtype="<f8", count=3, offset=self._po),
+        )
+
     def encode(self, stamp_ns: int, xyz: Sequence[float]) -> bytes:
         buf = self._t.buf
         sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
@@ -352,6 +366,16 @@ class TFMessageEncoder:
         self._vidx = (np.array(values, dtype=np.intp)[:, None] - 4) // 8 + np.arange(7)
         self._sidx = np.array(stamps, dtype=np.intp) // 4
         self._values = np.empty((n, 7))
+
+    @property
+    def buffer(self) -> bytearray:
+        """The message template that :meth:`encode` fills; ``bytes(buffer)`` is the message."""
+        return self._buf
+
+    def slots(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(float64 view, value indexes (n, 7), uint32 view, stamp indexes (n,)) of the
+        template, for a compiled caller that fills it like :meth:`encode`."""
+        return self._f64, self._vidx, self._u32, self._sidx
 
     def encode(self, stamp_ns: int, translation: Any, rotation: Any) -> bytes:
         """``translation`` (n, 3) m, ``rotation`` (n, 4) quaternions (x, y, z, w)."""

@@ -20,6 +20,7 @@ and the exact per-tick values stay in ``/ffotsmc/tick``.
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 from typing import Any
@@ -43,7 +44,7 @@ from ffotsmc_cli.logs.schema import (
     TFMessageEncoder,
     encode_string,
 )
-from ffotsmc_cli.jit import all_finite
+from ffotsmc_cli.jit import all_finite, kernel, warm_up_with
 from ffotsmc_cli.viewer.urdf_kinematics import ArmKinematics, UrdfError, UrdfModel
 
 #: Rate of /tf and the end-effector points in the log (Hz).
@@ -97,6 +98,47 @@ ARM_TOPICS = (
 )
 
 
+@kernel
+def _fill_arm_messages(
+    x: NDArray[np.float64],
+    ee: NDArray[np.float64],
+    ee_d: NDArray[np.float64],
+    a0: NDArray[np.float64],
+    a1: NDArray[np.float64],
+    xyz: NDArray[np.float64],
+    tf_f64: NDArray[np.float64],
+    vidx: NDArray[np.intp],
+    tf_u32: NDArray[np.uint32],
+    sidx: NDArray[np.intp],
+    actual: tuple,
+    desired: tuple,
+    sec: int,
+    nsec: int,
+) -> bool:
+    """The three messages of a tick of a revolute arm in their templates, in one call:
+    each joint's transform (ArmKinematics.joint_transforms) and stamp
+    (TFMessageEncoder.encode), the two end-effector points (PointStampedEncoder.encode).
+    False, with nothing written, where x, ee or ee_d is not finite (the caller's
+    Python path handles those)."""
+    for v in (x, ee, ee_d):
+        for i in range(v.shape[0]):
+            if not math.isfinite(v[i]):
+                return False
+    for i in range(x.shape[0]):
+        s, c = math.sin(0.5 * x[i]), math.cos(0.5 * x[i])
+        for m in range(3):
+            tf_f64[vidx[i, m]] = xyz[i, m]
+        for m in range(4):
+            tf_f64[vidx[i, 3 + m]] = a1[i, m] * s + a0[i, m] * c
+        tf_u32[sidx[i]] = sec
+        tf_u32[sidx[i] + 1] = nsec
+    for (stamp, point), p in ((actual, ee), (desired, ee_d)):
+        stamp[0], stamp[1] = sec, nsec
+        for m in range(3):
+            point[m] = p[m]
+    return True
+
+
 class ArmMessages:
     """The CDR messages of :data:`ARM_TOPICS` for one arm: what the log writes and the
     live Foxglove server (``foxglove_live.py``) sends, from the same encoders."""
@@ -105,6 +147,12 @@ class ArmMessages:
         self.kin = kin
         self._tf = TFMessageEncoder([(j.parent, j.child) for j in kin.driven])
         self._pt = PointStampedEncoder(kin.model.root)
+        # The compiled path of tick (_fill_arm_messages): its own templates of the two
+        # points, for a revolute arm.
+        parts = kin.revolute_parts()
+        self._pa, self._pd = PointStampedEncoder(kin.model.root), PointStampedEncoder(kin.model.root)
+        points = (self._pa.views(), self._pd.views())
+        self._fast = None if parts is None else (*parts, *self._tf.slots(), *points)
         static = kin.static_transforms()
         self._static = TFMessageEncoder([(p, c) for p, c, _t, _r in static])
         self._static_t = [t for *_x, t, _r in static]
@@ -126,6 +174,10 @@ class ArmMessages:
         """/tf, /end_effector/actual and /end_effector/desired at ``x`` (None if x is not
         finite: a diverged tick has no pose). An end effector that is None or not finite
         is the URDF's forward kinematics of x (x_d)."""
+        if self._fast is not None and ee is not None and ee_d is not None:
+            sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+            if _fill_arm_messages(x, ee, ee_d, *self._fast, sec & 0xFFFFFFFF, nsec):
+                return bytes(self._tf.buffer), bytes(self._pa.buffer), bytes(self._pd.buffer)
         if not all_finite(x):
             return None
         kin, pt = self.kin, self._pt
@@ -135,6 +187,13 @@ class ArmMessages:
         if ee_d is None or not all_finite(ee_d):
             ee_d = kin.end_effector(x_d)
         return self._tf.encode(stamp_ns, trans, rot), pt.encode(stamp_ns, ee), pt.encode(stamp_ns, ee_d)
+
+
+@warm_up_with
+def _warm_up() -> None:
+    tf, pa, pd = TFMessageEncoder([("a", "b")]), PointStampedEncoder("a"), PointStampedEncoder("a")
+    one, z3, points = np.ones((1, 4)), np.zeros(3), (pa.views(), pd.views())
+    _fill_arm_messages(np.zeros(1), z3, z3.copy(), one, one, np.zeros((1, 3)), *tf.slots(), *points, 1, 2)
 
 
 class FoxgloveTopics:

@@ -259,6 +259,12 @@ class ArmKinematics:
             return tuple(t.tolist()), j.quat
         return j.xyz, j.quat
 
+    def revolute_parts(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None:
+        """(A0, A1, xyz) of :meth:`joint_transforms` when every driven joint is revolute
+        (rotation A1 sin(q/2) + A0 cos(q/2), translation xyz), for a compiled caller;
+        None with a prismatic joint."""
+        return None if self._any_prismatic else (self._a0, self._a1, self._xyz)
+
     def joint_transforms(self, x: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Parent -> child translation (n, 3) and rotation (n, 4) of the driven joints at ``x``."""
         half = 0.5 * x * self._revolute if self._any_prismatic else 0.5 * x
