@@ -229,7 +229,7 @@ def main() -> None:
         w = OursTick(probe)
         while w.w._mcap.chunk_count == 0:
             k = w.w.samples
-            w.tick(k, data[0][k], data[1][k], data[2][k], data[3][k])
+            w.tick(k, data[0][k], data[1][k], data[2][k], data[3][k], data[4][k])
         per_chunk = w.w.samples
         w.close()
         print(f"crash guarantee (SIGKILL after n ticks; one chunk = {per_chunk} ticks):")

@@ -93,7 +93,10 @@ def breakdown(exp: Experiment, variant: str, log_path: Path, tmp: Path) -> dict[
     chunk compression happen every few ticks and belong to the cost.
     """
     log = read_log(log_path)
-    d, N, h = log.data, log.samples, exp.run.sample_time_s
+    N, h = log.samples, exp.run.sample_time_s
+    # Contiguous columns, as the loop passes them (a strided row would compile the
+    # kernels once more, inside the measurement).
+    d = {name: np.ascontiguousarray(col) for name, col in log.data.items()}
     pc = time.perf_counter
     out = {}
     warm_up_for(exp)  # the compiled kernels, as a run has them before its first tick

@@ -495,9 +495,10 @@ class LogWriter:
         blk["prefix"] = np.frombuffer(self._js.prefix, dtype=f"V{len(self._js.prefix)}")[0]
         blk["b1"] = blk["b2"] = np.frombuffer(self._js.between, dtype=f"V{len(self._js.between)}")[0]
         self._rows_blk = np.empty((cap, self.row_size))
-        #: Per stored tick (k, log time ns, overrun, t, period, compute, feedback age):
-        #: a list append is the cheapest store a tick can make.
-        self._numbers: list[tuple[int, int, int, float, float, float, float]] = []
+        #: Per stored tick (k, log time ns, overrun) and (t, period, compute, feedback
+        #: age): list appends are the cheapest store a tick can make.
+        self._ints: list[tuple[int, int, int]] = []
+        self._flts: list[tuple[float, float, float, float]] = []
         self._fill = 0
         self._idx_tick = m.index[self._cid]
         self._idx_js = m.index[self._js_cid]
@@ -563,7 +564,8 @@ class LogWriter:
                 f"a tick row has {self.row_size} float64 values, got shape {np.shape(row)}"
             ) from None
         ts = self._start_ns + round(t * 1e9) if log_time_ns is None else int(log_time_ns)
-        self._numbers.append((k, ts, 1 if overrun else 0, t, period_s, compute_s, feedback_age_s))
+        self._ints.append((k, ts, 1 if overrun else 0))
+        self._flts.append((t, period_s, compute_s, feedback_age_s))
         self._fill = i + 1
         self.samples += 1
         self._next_k = k + 1
@@ -579,9 +581,10 @@ class LogWriter:
         if not c:
             return
         b, rows, n = self._block[:c], self._rows_blk[:c], self.n
-        ints = np.array([v[:3] for v in self._numbers], dtype=np.int64)  # k, log time, overrun
-        flts = np.array([v[3:] for v in self._numbers], dtype=np.float64)  # t, period, compute, age
-        self._numbers.clear()
+        ints = np.array(self._ints, dtype=np.int64)  # k, log time, overrun
+        flts = np.array(self._flts, dtype=np.float64)  # t, period, compute, age
+        self._ints.clear()
+        self._flts.clear()
         k, ts = ints[:, 0], ints[:, 1]
         b["seq"] = b["seq2"] = k & 0xFFFFFFFF
         b["lt"] = b["pt"] = b["lt2"] = b["pt2"] = ts
