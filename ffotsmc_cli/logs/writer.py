@@ -136,6 +136,9 @@ class _UnbufferedFile:
             self._fd = -1
 
 
+#: Most ticks held back before their records are built (LogWriter.write_row).
+TICK_BATCH = 48
+
 #: Chunk compression (see the module docstring: the faster codec is the smaller stall).
 CHUNK_COMPRESSION = "lz4"
 
@@ -485,7 +488,11 @@ class LogWriter:
         tick_len = 4 + self.dtype.itemsize
         self._tick_record = 31 + tick_len  # 9 (opcode, length) + 22 (channel, seq, times) + payload
         self._pair = self._block_dtype.itemsize
-        cap = max(1, -(-int(chunk_size) // self._pair))  # ticks that fill a chunk
+        # Ticks are turned into records in batches of at most TICK_BATCH (and at every
+        # chunk end): a whole chunk's ticks at once made the chunk's last tick about
+        # 0.5 ms longer, enough to push a wall-clock cycle that waits for its drives'
+        # feedback past its period (benchmarks/bench_rt_jitter.py).
+        cap = max(1, min(TICK_BATCH, -(-int(chunk_size) // self._pair)))
         blk = self._block = np.zeros(cap, dtype=self._block_dtype)
         blk["op"] = blk["op2"] = 0x05
         blk["len"], blk["ch"] = 22 + tick_len, self._cid
@@ -571,8 +578,10 @@ class LogWriter:
         self._next_k = k + 1
         self.last_time_ns = ts
         m = self._mcap
-        if i + 1 == self._block.shape[0] or len(m.chunk) + (i + 1) * self._pair >= m.chunk_size:
+        if len(m.chunk) + (i + 1) * self._pair >= m.chunk_size:
             m.finish_chunk()
+        elif i + 1 == self._block.shape[0]:
+            self._flush_ticks()
 
     def _flush_ticks(self) -> None:
         """The stored ticks into the chunk: their records filled column by column, then
