@@ -9,10 +9,13 @@ was about forty such calls, 29 us per step; the whole MuJoCo tick was about a
 hundred calls, 113 us, against the 40 us that 50x real time allows
 (``benchmarks/bench_sim7.py``, ``benchmarks/bench_controller.py``; the numbers
 are in the README). Compiled, the same per-joint arithmetic runs in about a
-microsecond plus one call's dispatch. Numba compiles the plain Python loops that
-spell the equations, so the compiled code reads like the paper, and it needs no
-C compiler on the user's machine (wheels for every platform numpy has);
-``NUMBA_DISABLE_JIT=1`` runs the same functions as Python, for a debugger.
+microsecond plus one call's dispatch (about 0.4 us, and 0.08 us per argument):
+the controller step takes 4.3 us, and the MuJoCo tick, with the simulated arm's
+whole tick as one kernel (``run/lockstep.py``), 37.5 us. Numba compiles the
+plain Python loops that spell the equations, so the compiled code reads like
+the paper, and it needs no C compiler on the user's machine (wheels for every
+platform numpy has); ``NUMBA_DISABLE_JIT=1`` runs the same functions as Python,
+for a debugger.
 
 Settings, the same for every kernel
 -----------------------------------
