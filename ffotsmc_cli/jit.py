@@ -19,10 +19,16 @@ for a debugger.
 
 Settings, the same for every kernel
 -----------------------------------
-* ``cache=True``: the machine code is written next to the module (or, where that
-  is read-only, to numba's user cache) and reused by later processes, so only
-  the first run after an install pays the compilation (about a second per
-  kernel); forked workers inherit what their parent has loaded.
+* ``cache=True``: the machine code is written to disk and reused by later
+  processes, so only the first run after an install or a change pays the
+  compilation (about a second per kernel); forked workers inherit what their
+  parent has loaded. The cache lives in a folder named by a hash of every source
+  file of the package and of numba's version (:func:`_cache_dir`), under
+  ``$NUMBA_CACHE_DIR`` or ``~/.cache/ffotsmc/numba``: numba invalidates a cached
+  function only when its own file changes, and the kernels call kernels of other
+  modules (the compiled tick inlines the controller's, the observer's, the
+  drive's ...), so a change to a callee would otherwise leave its callers
+  running the old machine code.
 * ``error_model="numpy"``: a division by zero gives inf or NaN, as in numpy, and
   never raises inside the loop; the loop's finiteness check then reports the
   run as diverged.
@@ -32,15 +38,33 @@ Settings, the same for every kernel
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any, TypeVar
-
+import hashlib
 import math
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TypeVar
 
 import numba
 import numpy as np
 
 F = TypeVar("F", bound=Callable[..., Any])
+
+
+def _cache_dir() -> str:
+    """Where the compiled kernels are cached: one folder per version of the package's
+    sources and of numba (module docstring)."""
+    user_cache = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    base = os.environ.get("NUMBA_CACHE_DIR") or os.path.join(user_cache, "ffotsmc", "numba")
+    digest = hashlib.sha256(numba.__version__.encode())
+    pkg = Path(__file__).resolve().parent
+    for f in sorted(pkg.rglob("*.py")):
+        digest.update(f.relative_to(pkg).as_posix().encode())
+        digest.update(f.read_bytes())
+    return os.path.join(base, digest.hexdigest()[:16])
+
+
+numba.config.CACHE_DIR = _cache_dir()
 
 
 def kernel(fn: F) -> F:

@@ -170,3 +170,76 @@ def test_the_compiled_arm_messages_are_the_encoders_bytes():
     assert got is not None and got[1] == pt.encode(stamp, kin.end_effector(x))
     x[0] = np.inf
     assert arm.tick(stamp, x, x_d, ee_d, ee_d) is None
+
+
+def test_a_wrong_number_of_values_raises_instead_of_writing_past_the_arrays():
+    """numba does not check bounds: every kernel checks its inputs' lengths against the
+    joints it was built for and raises (a plug-in plant returning 5 values for 2
+    joints once overwrote memory and aborted the interpreter)."""
+    from ffotsmc_cli.control.controller import VARIANTS, Gains, SlidingModeController
+    from ffotsmc_cli.control.fractional import GLDerivative
+    from ffotsmc_cli.control.observer import SlidingPerturbationObserver, SPOGains
+
+    spo = SlidingPerturbationObserver(SPOGains.design([5.0, 6.0]), 0.002)
+    with pytest.raises(ValueError, match="one value per joint"):
+        spo.update(np.zeros(5), np.zeros(2))
+    one = np.ones(2)
+    ctrl = SlidingModeController(VARIANTS["SMCSPO"], Gains(one, one, one, one, one, one, one), 0.002)
+    with pytest.raises(ValueError, match="one value per joint"):
+        ctrl.step(np.zeros(5), np.zeros(5), np.zeros(5), np.zeros(5))
+    d = ctrl.step(np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2))
+    with pytest.raises(ValueError, match="one value per joint"):
+        ctrl.applied(np.zeros(7))
+    assert np.isfinite(d.tau).all()
+    with pytest.raises(ValueError, match="one sample per channel"):
+        GLDerivative([0.5, 0.7], 0.002).push(np.zeros(9))
+
+
+def test_the_compiled_tick_is_taken_only_for_the_classes_own_methods(tmp_path):
+    """A controller whose step is replaced (tests inject a diverging one) or a subclass
+    that overrides it must run through its own methods: the compiled tick, which calls
+    SlidingModeController's and SimulatedArm's kernels directly, would skip them."""
+    from ffotsmc_cli.run.lockstep import compiled_tick_parts, run_lockstep
+    from ffotsmc_cli.run.setup import make_controller, prepare
+
+    config = ROOT / "configs/sim-iiwa-mujoco/assembly.toml"
+    exp, text = load_experiment(config, parse_overrides(["run.duration_s=0.2"]))
+    plain = prepare(exp, text, None, log_path=tmp_path / "plain.mcap")
+    assert compiled_tick_parts(plain) is not None
+    run_lockstep(plain, progress=False)
+    ctrl = make_controller(exp)
+    calls = []
+    original = ctrl.step
+
+    def step(x, xdot, x_d, xddot_d):  # noqa: ANN001, ANN202
+        calls.append(1)
+        d = original(x, xdot, x_d, xddot_d)
+        if len(calls) > 20:
+            d.tau[2] = np.nan
+        return d
+
+    ctrl.step = step
+    session = prepare(exp, text, None, log_path=tmp_path / "injected.mcap", controller=ctrl)
+    assert compiled_tick_parts(session) is None
+    res = run_lockstep(session, progress=False)
+    assert res.status == "diverged" and "non-finite" in res.reason and len(calls) == 21
+
+
+def test_the_log_row_takes_the_reference_the_session_holds_when_it_is_written(tmp_path):
+    """identify replaces a session's reference by its excitation after set-up: the log
+    must record that one, not the config's trajectory sampled at set-up."""
+    from ffotsmc_cli.logs import read_log
+    from ffotsmc_cli.run.setup import prepare
+
+    config = ROOT / "configs/siso/paper-fig3.toml"
+    exp, text = load_experiment(config, parse_overrides(["run.duration_s=0.01"]))
+    session = prepare(exp, text, None, log_path=tmp_path / "run.mcap")
+    n = session.planned
+    session.ref_x, session.ref_v = np.full((n, 1), 0.123), np.full((n, 1), 4.5)
+    session.ref_a = np.full((n, 1), -6.0)
+    d = session.controller.step(np.zeros(1), np.zeros(1), session.ref_x[0], session.ref_a[0])
+    session.log(0, np.zeros(1), np.zeros(1), d, d.tau, None, 0.002, 1e-5)
+    session.finish("completed", "")
+    session.plant.close()
+    log = read_log(tmp_path / "run.mcap")
+    assert (log.data["x_d"][0, 0], log.data["xdot_d"][0, 0], log.data["xddot_d"][0, 0]) == (0.123, 4.5, -6.0)

@@ -167,7 +167,9 @@ def control_step(
     and the module's name the equations). ``pos``: the GL buffer's next column;
     ``flags``: (started, torque limited); ``out`` = rows (e, s, u, tau, x^1, x^2,
     x^3, psi^), the order of the log's joint signals."""
-    n = x.shape[0]
+    n = par.shape[1]
+    if x.shape[0] != n or xdot.shape[0] != n or x_d.shape[0] != n or xddot_d.shape[0] != n:
+        raise ValueError("controller step: x, xdot, x_d and xddot_d need one value per joint")
     started = flags[0] != 0
     # (16) with u of the last period; at t = 0 no period has passed, so the SPO
     # starts on the first measurement instead (SlidingPerturbationObserver.reset).
@@ -239,6 +241,8 @@ def applied_input(
 ) -> None:
     """SlidingModeController.applied: u of the applied torque, (14) inverted, where it
     differs from the commanded one."""
+    if tau.shape[0] != par.shape[1] or commanded.shape[0] != par.shape[1]:
+        raise ValueError("controller applied: tau needs one value per joint")
     for j in range(tau.shape[0]):
         if tau[j] != commanded[j]:
             u_slot[j] = (tau[j] - mem[_CX, j]) * par[_INV_MO_ETA, j]

@@ -85,6 +85,8 @@ def _gl_history(
 
 @kernel
 def _gl_push(buf: NDArray[np.float64], pos: NDArray[np.int64], past_len: int, f: NDArray[np.float64]) -> None:
+    if f.shape[0] != buf.shape[0]:
+        raise ValueError("GL push: one sample per channel")
     p = gl_make_room(buf, pos, past_len)
     for c in range(f.shape[0]):
         buf[c, p] = f[c]

@@ -204,6 +204,8 @@ def spo_update(
     saturated innovation of the new measurement ``y``. ``par`` = rows
     (eta, L_1, L_2, L_3, eps). NaN passes through the saturation, so a diverging
     loop is seen as diverged."""
+    if y.shape[0] != par.shape[1] or u.shape[0] != par.shape[1]:
+        raise ValueError("SPO update: y and u need one value per joint")
     hh = 0.5 * h * h
     for j in range(y.shape[0]):
         eta, eps = par[0, j], par[4, j]

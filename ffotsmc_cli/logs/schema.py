@@ -326,6 +326,8 @@ def _scatter_tf(
 ) -> None:
     """TFMessageEncoder.encode's writes into the template: each transform's seven values
     at its slots, each stamp's (sec, nsec)."""
+    if values.shape[0] != vidx.shape[0] or values.shape[1] != 7:
+        raise ValueError("TFMessage: one transform per frame")
     for i in range(values.shape[0]):
         for m in range(7):
             f64[vidx[i, m]] = values[i, m]

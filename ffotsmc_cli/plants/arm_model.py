@@ -66,6 +66,8 @@ ArmT = TypeVar("ArmT", bound="SimulatedArm")
 @kernel
 def drive_clip(tau: NDArray[np.float64], limit: NDArray[np.float64], out: NDArray[np.float64]) -> bool:
     """The drive: ``out`` = tau clipped to +-limit (NaN passes); whether any was clipped."""
+    if tau.shape[0] != limit.shape[0] or out.shape[0] != limit.shape[0]:
+        raise ValueError("drive: the torque needs one value per joint")
     clipped = False
     for j in range(tau.shape[0]):
         t, lim = tau[j], limit[j]
@@ -94,6 +96,8 @@ def encoder_sample(
     """The sensors at the end of a period into the next row of the rings (``pos`` =
     [newest row, samples taken], both moved on): encoder positions (quantised to
     whole counts), their backward difference as the velocity, the true end effector."""
+    if q.shape[0] != Q.shape[1] or ee.shape[0] != 3:
+        raise ValueError("encoder: one position per joint and a 3-D end effector")
     prev = pos[0]
     w = prev + 1 if prev + 1 < Q.shape[0] else 0
     pos[0] = w
@@ -120,6 +124,8 @@ def encoder_read(
 ) -> None:
     """What the controller sees now, into ``x``, ``xdot``, ``ee``: joint j's reading of
     ``delays[j]`` periods ago, the end effector of ``ee_delay`` periods ago."""
+    if x.shape[0] != Q.shape[1] or xdot.shape[0] != Q.shape[1] or ee.shape[0] != 3:
+        raise ValueError("encoder read: one value per joint and a 3-D end effector")
     w, L = pos[0], Q.shape[0]
     for j in range(Q.shape[1]):
         r = (w - delays[j]) % L

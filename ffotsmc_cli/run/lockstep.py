@@ -114,15 +114,28 @@ def _arm_tick(
 
 def compiled_tick_parts(session: Session) -> tuple[Any, Any] | None:
     """The plant's and the controller's parts of :func:`_arm_tick`, or None where the
-    session is not a simulated arm (no external torque) driven by the SPO controller
-    writing into the log row; those run the generic loop."""
+    compiled tick would not do what the generic loop does; those run the generic
+    loop. It needs a simulated arm (no external torque) whose measure / apply /
+    end_effector and drive and sensors are :class:`SimulatedArm`'s own, and the SPO
+    controller writing into the log row with :class:`SlidingModeController`'s own
+    step and applied (a subclass or an instance that replaces them, as tests inject
+    a diverging controller, goes through its own methods)."""
+    from ffotsmc_cli.control.controller import SlidingModeController
     from ffotsmc_cli.plants.arm_model import SimulatedArm
 
-    plant = session.plant
-    if not isinstance(plant, SimulatedArm) or session.bound is None or session.row_ee is None:
+    plant, ctrl = session.plant, session.bound
+    if not isinstance(plant, SimulatedArm) or ctrl is None or session.row_ee is None:
         return None
-    parts = plant.compiled_parts()
-    return None if parts is None else (parts, session.bound.kernel_args)
+    own = all(
+        getattr(type(obj), name) is getattr(base, name) and name not in vars(obj)
+        for obj, base, names in (
+            (ctrl, SlidingModeController, ("step", "applied")),
+            (plant, SimulatedArm, ("measure", "apply", "end_effector", "_actuate", "_sample")),
+        )
+        for name in names
+    )
+    parts = plant.compiled_parts() if own else None
+    return None if parts is None else (parts, ctrl.kernel_args)
 
 
 @warm_up_with

@@ -80,7 +80,9 @@ def check_tick(
     the limits too, but non-finite is reported first. Records the tick's errors for
     the run's tables: ``errors[k] = e`` and, where ``ee_errors`` has rows,
     ``ee_errors[k] = ee - ee_ref[k]``."""
-    n = x.shape[0]
+    n = bounds.shape[1]
+    if x.shape[0] != n or xdot.shape[0] != n or tau.shape[0] != n or e.shape[0] != n or errors.shape[1] != n:
+        raise ValueError("tick check: x, xdot, tau and e need one value per joint")
     for j in range(n):
         errors[k, j] = e[j]
     if ee_errors.shape[0] > 0:

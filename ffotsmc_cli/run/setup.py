@@ -313,7 +313,8 @@ class Session:
         self._row_ref, self._row_diag = signals[2:5], signals[5:13]
         self.row_ee = self.row[n * len(JOINT_SIGNALS) :][:3] if w.with_ee else None
         self.row_ee_d = self.row[n * len(JOINT_SIGNALS) :][3:6] if w.with_ee else None
-        #: (planned, 3, n): x_d, xdot_d, xddot_d per tick, as the row holds them.
+        #: (planned, 3, n): x_d, xdot_d, xddot_d per tick, as the row holds them, for the
+        #: compiled tick (run/lockstep.py); log() reads ref_x, ref_v, ref_a themselves.
         self.ref3 = np.ascontiguousarray(np.stack([self.ref_x, self.ref_v, self.ref_a], axis=1))
         #: The controller whose diagnostics are written straight into the row (else None).
         self.bound: SlidingModeController | None = None
@@ -348,7 +349,8 @@ class Session:
             self.row_x[:] = x
         if xdot is not self.row_xdot:
             self.row_xdot[:] = xdot
-        self._row_ref[...] = self.ref3[k]
+        ref = self._row_ref  # from ref_x, ref_v, ref_a, which identify replaces after set-up
+        ref[0], ref[1], ref[2] = self.ref_x[k], self.ref_v[k], self.ref_a[k]
         if d is not self._bound:
             rd = self._row_diag
             for i, a in enumerate((d.e, d.s, d.u, d.tau, d.x1_hat, d.x2_hat, d.x3_hat, d.psi_hat)):

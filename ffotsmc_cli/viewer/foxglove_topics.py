@@ -120,6 +120,8 @@ def _fill_arm_messages(
     (TFMessageEncoder.encode), the two end-effector points (PointStampedEncoder.encode).
     False, with nothing written, where x, ee or ee_d is not finite (the caller's
     Python path handles those)."""
+    if x.shape[0] != a0.shape[0] or ee.shape[0] != 3 or ee_d.shape[0] != 3:
+        raise ValueError("arm messages: one position per driven joint and 3-D end effectors")
     for v in (x, ee, ee_d):
         for i in range(v.shape[0]):
             if not math.isfinite(v[i]):

@@ -39,6 +39,8 @@ def _rotations(
     half: NDArray[np.float64], a0: NDArray[np.float64], a1: NDArray[np.float64], out: NDArray[np.float64]
 ) -> None:
     """out[i] = A1[i] sin(half[i]) + A0[i] cos(half[i]): joint i's rotation quaternion."""
+    if half.shape[0] != a0.shape[0] or out.shape[0] != a0.shape[0]:
+        raise ValueError("joint rotations: one position per driven joint")
     for i in range(half.shape[0]):
         s, c = math.sin(half[i]), math.cos(half[i])
         for m in range(4):
