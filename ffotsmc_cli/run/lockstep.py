@@ -11,7 +11,8 @@ ranked). The log is closed properly in every case, so it is valid up to the last
 tick.
 
 Two forms of the same tick. A simulated arm (``plants/arm_model.py``, no external
-torque) driven by the SPO controller runs each tick as one compiled call,
+torque) driven by the SPO controller, both with their classes' own methods
+(:func:`compiled_tick_parts`), runs each tick as one compiled call,
 :func:`_arm_tick` (sensors, controller, check, drive), then the record and the
 engine's physics step; any other plant or controller runs the generic loop of
 Python calls through the ``Plant`` and controller interfaces. Both call the same
