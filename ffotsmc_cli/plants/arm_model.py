@@ -81,6 +81,22 @@ def drive_clip(tau: NDArray[np.float64], limit: NDArray[np.float64], out: NDArra
 
 
 @kernel
+def encoder_quantise(
+    q: NDArray[np.float64],
+    q_scale: NDArray[np.float64],
+    q_step: NDArray[np.float64],
+    quantise: bool,
+    out: NDArray[np.float64],
+) -> None:
+    """Encoder positions into ``out``: ``q`` rounded to whole counts (``q_scale`` counts
+    per rad, ``q_step`` rad per count), or ``q`` itself without quantisation."""
+    if q.shape[0] != out.shape[0] or q_scale.shape[0] != out.shape[0]:
+        raise ValueError("encoder: one position per joint")
+    for j in range(out.shape[0]):
+        out[j] = np.rint(q[j] * q_scale[j]) * q_step[j] if quantise else q[j]
+
+
+@kernel
 def encoder_sample(
     q: NDArray[np.float64],
     ee: NDArray[np.float64],
@@ -102,10 +118,9 @@ def encoder_sample(
     w = prev + 1 if prev + 1 < Q.shape[0] else 0
     pos[0] = w
     pos[1] += 1
+    encoder_quantise(q, q_scale, q_step, quantise, Q[w])
     for j in range(Q.shape[1]):
-        qj = np.rint(q[j] * q_scale[j]) * q_step[j] if quantise else q[j]
-        Q[w, j] = qj
-        V[w, j] = (qj - Q[prev, j]) * inv_h
+        V[w, j] = (Q[w, j] - Q[prev, j]) * inv_h
     for i in range(3):
         E[w, i] = ee[i]
 
@@ -140,6 +155,7 @@ def encoder_read(
 def _warm_up() -> None:
     one, ring, pos = np.ones(1), np.ones((2, 1)), np.zeros(2, dtype=np.int64)
     drive_clip(one, one, one)
+    encoder_quantise(one, one, one, True, one.copy())
     encoder_sample(one, np.ones(3), pos, ring, ring.copy(), np.ones((2, 3)), one, one, 1.0, True)
     encoder_read(pos, ring, ring, np.ones((2, 3)), np.zeros(1, dtype=np.int64), 0, one, one, np.ones(3))
 
@@ -309,21 +325,16 @@ class SimulatedArm(Plant):
         self._q_step = (2.0 * math.pi) / counts
         self._quantise = bool(np.any(self.counts_per_rev > 0))
         self._inv_h = 1.0 / self.h
-        # Delay: ring buffers of the encoder reading, its velocity and the true end effector.
+        # Delay: ring buffers of the encoder reading, its velocity and the true end effector
+        # (joint j reads row newest - delay_j, encoder_read), and what measure() hands out.
         d = self.delay_samples
         self._L = int(d.max()) + 1
-        self._uniform_delay = bool(np.all(d == d[0]))
         self._ee_delay = int(d.max())
         self._Q = np.zeros((self._L, n))
         self._V = np.zeros((self._L, n))
         self._E = np.zeros((self._L, 3))
-        # Row views, made once (indexing a 2-D array builds a new view every time).
-        self._Q_rows, self._V_rows, self._E_rows = list(self._Q), list(self._V), list(self._E)
-        self._cols = np.arange(n)
-        # rows[w] = the buffer row each joint reads when the newest row is w.
-        self._rows = (np.arange(self._L)[:, None] - d[None, :]) % self._L
-        self._read_row = [int(r) for r in self._rows[:, 0]]
-        self._ee_row = [(w - self._ee_delay) % self._L for w in range(self._L)]
+        # (end_effector() reads its ring row itself: it is asked for on its own too.)
+        self._x, self._xdot, self._ee_read = np.zeros(n), np.zeros(n), np.zeros(3)
         #: [newest ring row, samples taken]: an array, so that a compiled loop moves it on.
         self._pos = np.zeros(2, dtype=np.int64)
 
@@ -392,18 +403,11 @@ class SimulatedArm(Plant):
     def _reset_sensors(self, q: Sequence[float] | NDArray[np.float64], ee: ArrayLike) -> None:
         """Fill the sensor history with the reading of the state (q, ee), at rest."""
         self._pos[:] = 0
-        self._quantised(q, self._Q_rows[0])
-        self._Q[:] = self._Q_rows[0]
+        q0 = self._Q[0]
+        encoder_quantise(np.asarray(q, dtype=np.float64), self._q_scale, self._q_step, self._quantise, q0)
+        self._Q[:] = q0
         self._V[:] = 0.0
         self._E[:] = ee
-
-    def _quantised(self, q: Sequence[float] | NDArray[np.float64], out: NDArray[np.float64]) -> None:
-        if self._quantise:
-            np.multiply(q, self._q_scale, out=out)
-            np.rint(out, out=out)
-            out *= self._q_step
-        else:
-            out[:] = q
 
     def _sample(self, q: Sequence[float] | NDArray[np.float64], ee: ArrayLike) -> None:
         """The sensors at the end of a period: encoder sample and end effector into the ring."""
@@ -446,17 +450,14 @@ class SimulatedArm(Plant):
     # --- Plant interface -----------------------------------------------------------
 
     def measure(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Encoder positions and velocities, delayed (arrays valid until ``apply``)."""
-        w = self._pos[0]
-        if self._uniform_delay:
-            r = self._read_row[w]
-            return self._Q_rows[r], self._V_rows[r]
-        rows = self._rows[w]
-        return self._Q[rows, self._cols], self._V[rows, self._cols]
+        """Encoder positions and velocities, delayed (arrays valid until the next call)."""
+        x, xdot, ee = self._x, self._xdot, self._ee_read
+        encoder_read(self._pos, self._Q, self._V, self._E, self.delay_samples, self._ee_delay, x, xdot, ee)
+        return x, xdot
 
     def end_effector(self) -> NDArray[np.float64]:
         """True end-effector position (m) at the instant of the measurement."""
-        return self._E_rows[self._ee_row[self._pos[0]]]
+        return self._E[(int(self._pos[0]) - self._ee_delay) % self._L]
 
     def apply(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
         """Limit ``tau``, advance one period with it held, sample the sensors; return
