@@ -38,7 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ffotsmc_cli.control.fractional import PAPER_MEMORY, GLDerivative, gl_make_room, gl_past
-from ffotsmc_cli.control.observer import SlidingPerturbationObserver, SPOGains, spo_update
+from ffotsmc_cli.control.observer import SlidingPerturbationObserver, SPOGains, spo_start, spo_update
 from ffotsmc_cli.jit import kernel, warm_up_with
 
 @dataclass(frozen=True)
@@ -176,12 +176,7 @@ def control_step(
     if started:
         spo_update(x, u_slot, h, spo_par, spo_z)
     else:
-        for j in range(n):
-            eta = spo_par[0, j]
-            spo_z[0, j] = x[j]
-            spo_z[1, j] = xdot[j]
-            spo_z[2, j] = 0.0
-            spo_z[3, j] = eta * xdot[j]
+        spo_start(x, xdot, np.zeros(n), spo_par, spo_z)
     p = gl_make_room(buf, pos, w_past.shape[1])
     limited = flags[1] != 0
     for j in range(n):

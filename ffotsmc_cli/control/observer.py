@@ -228,6 +228,26 @@ def spo_update(
         z[3, j] = eta * x2n - psin / eta  # x^3, eq. (15)
 
 
+@kernel
+def spo_start(
+    x1: NDArray[np.float64],
+    x2: NDArray[np.float64],
+    psi: NDArray[np.float64],
+    par: NDArray[np.float64],
+    z: NDArray[np.float64],
+) -> None:
+    """The estimates at t = 0 (see "Start" in the module docstring): x^1 = x1, x^2 = x2,
+    psi^ = psi, x^3 = eta x^2 - psi^ / eta, eq. (15)."""
+    if x1.shape[0] != par.shape[1] or x2.shape[0] != par.shape[1] or psi.shape[0] != par.shape[1]:
+        raise ValueError("SPO start: one value per joint")
+    for j in range(x1.shape[0]):
+        eta = par[0, j]
+        z[0, j] = x1[j]
+        z[1, j] = x2[j]
+        z[2, j] = psi[j]
+        z[3, j] = eta * x2[j] - psi[j] / eta
+
+
 class SlidingPerturbationObserver:
     """SPO of eq. (16) for n joints, discretised as in the module docstring.
 
@@ -261,11 +281,12 @@ class SlidingPerturbationObserver:
         unless known) and x^3 = eta x^2 - psi^ / eta, eq. (15). No update follows at
         t = 0: :meth:`update` spans a period, and none has passed. Returns psi^.
         """
-        z, eta = self.z, self.gains.eta
-        z[0] = x1
-        z[1] = 0.0 if x2 is None else x2
-        z[2] = 0.0 if psi is None else psi
-        z[3] = eta * z[1] - z[2] / eta
+        n = self.n
+
+        def per_joint(v: ArrayLike | None) -> NDArray[np.float64]:
+            return np.zeros(n) if v is None else np.broadcast_to(np.asarray(v, dtype=np.float64), (n,)).copy()
+
+        spo_start(per_joint(x1), per_joint(x2), per_joint(psi), self.par, self.z)
         return self.psi_hat
 
     def update(self, y: ArrayLike, u_prev: ArrayLike) -> NDArray[np.float64]:
