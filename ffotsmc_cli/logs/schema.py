@@ -315,7 +315,7 @@ class PointStampedEncoder:
 
 
 @kernel
-def _scatter_tf(
+def scatter_tf(
     f64: np.ndarray,
     vidx: np.ndarray,
     values: np.ndarray,
@@ -385,7 +385,7 @@ class TFMessageEncoder:
         v = self._values
         v[:, :3] = translation
         v[:, 3:] = rotation
-        _scatter_tf(self._f64, self._vidx, v, self._u32, self._sidx, sec & 0xFFFFFFFF, nsec)  # int32 sec
+        scatter_tf(self._f64, self._vidx, v, self._u32, self._sidx, sec & 0xFFFFFFFF, nsec)  # int32 sec
         return bytes(self._buf)
 
 

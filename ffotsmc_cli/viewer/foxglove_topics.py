@@ -43,9 +43,10 @@ from ffotsmc_cli.logs.schema import (
     PointStampedEncoder,
     TFMessageEncoder,
     encode_string,
+    scatter_tf,
 )
 from ffotsmc_cli.jit import all_finite, kernel, warm_up_with
-from ffotsmc_cli.viewer.urdf_kinematics import ArmKinematics, UrdfError, UrdfModel
+from ffotsmc_cli.viewer.urdf_kinematics import ArmKinematics, UrdfError, UrdfModel, joint_rotations
 
 #: Rate of /tf and the end-effector points in the log (Hz).
 TF_RATE_HZ = 50.0
@@ -126,14 +127,13 @@ def _fill_arm_messages(
         for i in range(v.shape[0]):
             if not math.isfinite(v[i]):
                 return False
-    for i in range(x.shape[0]):
-        s, c = math.sin(0.5 * x[i]), math.cos(0.5 * x[i])
-        for m in range(3):
-            tf_f64[vidx[i, m]] = xyz[i, m]
-        for m in range(4):
-            tf_f64[vidx[i, 3 + m]] = a1[i, m] * s + a0[i, m] * c
-        tf_u32[sidx[i]] = sec
-        tf_u32[sidx[i] + 1] = nsec
+    n = x.shape[0]
+    values = np.empty((n, 7))  # translation, rotation: what TFMessageEncoder.encode scatters
+    values[:, :3] = xyz
+    rotation = np.empty((n, 4))
+    joint_rotations(0.5 * x, a0, a1, rotation)
+    values[:, 3:] = rotation
+    scatter_tf(tf_f64, vidx, values, tf_u32, sidx, sec, nsec)
     for (stamp, point), p in ((actual, ee), (desired, ee_d)):
         stamp[0], stamp[1] = sec, nsec
         for m in range(3):

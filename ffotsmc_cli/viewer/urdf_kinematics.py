@@ -35,7 +35,7 @@ from ffotsmc_cli.jit import kernel, warm_up_with
 
 
 @kernel
-def _rotations(
+def joint_rotations(
     half: NDArray[np.float64], a0: NDArray[np.float64], a1: NDArray[np.float64], out: NDArray[np.float64]
 ) -> None:
     """out[i] = A1[i] sin(half[i]) + A0[i] cos(half[i]): joint i's rotation quaternion."""
@@ -50,7 +50,7 @@ def _rotations(
 @warm_up_with
 def _warm_up() -> None:
     one = np.ones((1, 4))
-    _rotations(np.ones(1), one, one, one.copy())
+    joint_rotations(np.ones(1), one, one, one.copy())
 
 MOVABLE = ("revolute", "continuous", "prismatic")
 #: The frame name given to the end-effector point (the link's frame plus its offset).
@@ -271,7 +271,7 @@ class ArmKinematics:
         """Parent -> child translation (n, 3) and rotation (n, 4) of the driven joints at ``x``."""
         half = 0.5 * x * self._revolute if self._any_prismatic else 0.5 * x
         rot = np.empty((half.shape[0], 4))
-        _rotations(np.ascontiguousarray(half, dtype=np.float64), self._a0, self._a1, rot)
+        joint_rotations(np.ascontiguousarray(half, dtype=np.float64), self._a0, self._a1, rot)
         if not self._any_prismatic:
             return self._xyz, rot
         return self._xyz + self._slide * x[:, None], rot
