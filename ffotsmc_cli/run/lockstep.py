@@ -276,13 +276,9 @@ def _compiled_ticks(
     plant, h, n = session.plant, session.h, session.plant.n_joints
     bounds, errors, ee_ref, ee_errors = limits.check_args(errors, session.ref_ee, ee_err)
     check = (bounds, errors, ee_errors)
-    sig, row_ee, row_ee_d, ref3, row = (
-        session.row_signals,
-        session.row_ee,
-        session.row_ee_d,
-        session.ref3,
-        session.row,
-    )
+    sig, row_ee, row_ee_d, row = session.row_signals, session.row_ee, session.row_ee_d, session.row
+    # (planned, 3, n): x_d, xdot_d, xddot_d per tick, as the log row holds them.
+    ref3 = np.ascontiguousarray(np.stack([session.ref_x, session.ref_v, session.ref_a], axis=1))
     write_row, after_tick, advance = session.writer.write_row, session.after_tick, plant._advance
     tau_joint, diag, perf, tick = drive[1], session.bound.diag, time.perf_counter, _arm_tick
     q, ee_true = np.zeros(n), np.zeros(3)  # not read at k = 0: the reset filled the sensors

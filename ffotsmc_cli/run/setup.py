@@ -313,15 +313,10 @@ class Session:
         self._row_ref, self._row_diag = signals[2:5], signals[5:13]
         self.row_ee = self.row[n * len(JOINT_SIGNALS) :][:3] if w.with_ee else None
         self.row_ee_d = self.row[n * len(JOINT_SIGNALS) :][3:6] if w.with_ee else None
-        #: (planned, 3, n): x_d, xdot_d, xddot_d per tick, as the row holds them, for the
-        #: compiled tick (run/lockstep.py); log() reads ref_x, ref_v, ref_a themselves.
-        self.ref3 = np.ascontiguousarray(np.stack([self.ref_x, self.ref_v, self.ref_a], axis=1))
         #: The controller whose diagnostics are written straight into the row (else None).
         self.bound: SlidingModeController | None = None
-        self._bound: Diagnostics | None = None
         if isinstance(self.controller, SlidingModeController):
             self.controller.bind_output(self._row_diag)
-            self._bound = self.controller.diag
             self.bound = self.controller
         #: Called after each tick's record (topics, live view), or None when there is neither.
         self.after_tick = self._after_tick if (self.topics is not None or self.view is not None) else None
@@ -351,7 +346,7 @@ class Session:
             self.row_xdot[:] = xdot
         ref = self._row_ref  # from ref_x, ref_v, ref_a, which identify replaces after set-up
         ref[0], ref[1], ref[2] = self.ref_x[k], self.ref_v[k], self.ref_a[k]
-        if d is not self._bound:
+        if self.bound is None or d is not self.bound.diag:
             rd = self._row_diag
             for i, a in enumerate((d.e, d.s, d.u, d.tau, d.x1_hat, d.x2_hat, d.x3_hat, d.psi_hat)):
                 rd[i] = a
