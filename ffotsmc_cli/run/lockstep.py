@@ -178,8 +178,11 @@ def run_lockstep(session: Session, *, progress: bool | None = None, compiled_tic
         # Overflow on the way to inf/NaN is detected below; numpy's warnings would
         # only clutter the one-line message the user gets.
         with StopFlag() as stop, np.errstate(over="ignore", invalid="ignore"):
-            ticks = _compiled_ticks if compiled is not None else _generic_ticks
-            status, reason = ticks(session, limits, compiled, errors, ee_err, stop, bar, progress, count)
+            common = (errors, ee_err, stop, bar, progress, count)
+            if compiled is not None:
+                status, reason = _compiled_ticks(session, limits, compiled, *common)
+            else:
+                status, reason = _generic_ticks(session, limits, *common)
         done = count[0]
     except KeyboardInterrupt:
         done = count[0]
@@ -210,7 +213,6 @@ def run_lockstep(session: Session, *, progress: bool | None = None, compiled_tic
 def _generic_ticks(
     session: Session,
     limits: Any,
-    _compiled: Any,
     errors: np.ndarray,
     ee_err: np.ndarray | None,
     stop: StopFlag,
