@@ -11,7 +11,7 @@ hundred calls, 113 us, against the 40 us that 50x real time allows
 are in the README). Compiled, the same per-joint arithmetic runs in about a
 microsecond plus one call's dispatch (about 0.4 us, and 0.08 us per argument):
 the controller step takes 4.3 us, and the MuJoCo tick, with the simulated arm's
-whole tick as one kernel (``run/lockstep.py``), 38.8 us. Numba compiles the
+whole tick as one kernel (``run/lockstep.py``), 36.6 us. Numba compiles the
 plain Python loops that spell the equations, so the compiled code reads like
 the paper, and it needs no C compiler on the user's machine (wheels for every
 platform numpy has); ``NUMBA_DISABLE_JIT=1`` runs the same functions as Python,
