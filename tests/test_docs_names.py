@@ -48,6 +48,8 @@ CLI_COMMANDS = {
     "emulate",
     "sweep",
     "tune",
+    "reproduce",
+    "report",
 }
 #: The statuses a run's log closes with.
 RUN_STATUSES = {"completed", "interrupted", "diverged", "safety_stop", "crashed"}
