@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import math
 import sys
-from pathlib import Path
 
 import pytest
 
@@ -76,8 +75,19 @@ def test_sweep_and_tune_results_as_frames(tmp_path):
 
     db = tmp_path / "tune.db"
     cli(
-        "tune", str(PAPER_FIG3), "--variant", "SMCSPO", "--trials", "2", "--set", "run.duration_s=0.2",
-        "--out", str(tmp_path / "best.toml"), "--storage", f"sqlite:///{db}", "--quiet",
+        "tune",
+        str(PAPER_FIG3),
+        "--variant",
+        "SMCSPO",
+        "--trials",
+        "2",
+        "--set",
+        "run.duration_s=0.2",
+        "--out",
+        str(tmp_path / "best.toml"),
+        "--storage",
+        f"sqlite:///{db}",
+        "--quiet",
         check_rc=0,
     )
     tf = ff.tune_frame(db)
@@ -104,7 +114,8 @@ def test_the_example_notebook_runs(tmp_path):
     }
     (spec_dir / "kernel.json").write_text(json.dumps(spec))
     km = KernelManager(
-        kernel_name="ffotsmc-test", kernel_spec_manager=KernelSpecManager(kernel_dirs=[str(tmp_path / "kernels")])
+        kernel_name="ffotsmc-test",
+        kernel_spec_manager=KernelSpecManager(kernel_dirs=[str(tmp_path / "kernels")]),
     )
     nb = nbformat.read(ROOT / "docs" / "api-example.ipynb", as_version=4)
     client = nbclient.NotebookClient(nb, km=km, timeout=120, resources={"metadata": {"path": str(tmp_path)}})

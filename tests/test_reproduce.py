@@ -32,7 +32,9 @@ README = ROOT / "README.md"
 def test_the_readme_marks_its_tool_made_tables():
     tables = marked_tables(README.read_text(encoding="utf-8"))
     commands = [t.command for t in tables]
-    assert "ffotsmc compare configs/siso/paper-fig3.toml --variants all,PID,ADRC --format markdown" in commands
+    assert (
+        "ffotsmc compare configs/siso/paper-fig3.toml --variants all,PID,ADRC --format markdown" in commands
+    )
     assert any(t.check == "run" for t in tables) and any(t.check != "run" for t in tables)
     for t in tables:
         assert t.check == "run" or (ROOT / t.check).is_file(), t.check
@@ -178,8 +180,17 @@ def interrupted(tmp_path_factory) -> tuple[Path, int]:
     """``reproduce --quick`` of two sections, SIGINT once the second step has begun."""
     out = tmp_path_factory.mktemp("reproduce") / "rep"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "ffotsmc_cli.cli", "reproduce", "--quick", "--only", "siso-fig3,tune-siso-fig3",
-         "--out", str(out)],
+        [
+            sys.executable,
+            "-m",
+            "ffotsmc_cli.cli",
+            "reproduce",
+            "--quick",
+            "--only",
+            "siso-fig3,tune-siso-fig3",
+            "--out",
+            str(out),
+        ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -211,7 +222,9 @@ def test_ctrl_c_leaves_the_report_of_what_finished(interrupted):
 
     rep = Report.from_json(json.loads((out / "sources" / "manifest.json").read_text()))
     assert [s.status for s in rep.sections] == ["done", "interrupted"]
-    assert rep.sections[0].steps[0].command.startswith("ffotsmc compare siso/paper-fig3 --variants all,PID,ADRC")
+    assert (
+        rep.sections[0].steps[0].command.startswith("ffotsmc compare siso/paper-fig3 --variants all,PID,ADRC")
+    )
     assert "quick" in md.lower() and "sha256" in md and "Commit:" in md and "cores" in md
     assert len(list((out / "logs" / "siso-fig3").glob("*/*.mcap"))) == 7
 
@@ -232,9 +245,16 @@ def _chromium() -> str | None:
 def test_the_report_opens_in_a_real_browser_without_a_network(interrupted, tmp_path):
     out, _ = interrupted
     flags = [
-        "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync",
-        f"--user-data-dir={tmp_path / 'profile'}", "--host-resolver-rules=MAP * ~NOTFOUND",
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        f"--user-data-dir={tmp_path / 'profile'}",
+        "--host-resolver-rules=MAP * ~NOTFOUND",
     ]
     page = (out / "report.html").resolve().as_uri()
     dom = subprocess.run(
@@ -246,7 +266,28 @@ def test_the_report_opens_in_a_real_browser_without_a_network(interrupted, tmp_p
     shot = tmp_path / "shot.png"
     subprocess.run(
         [_chromium(), *flags, f"--screenshot={shot}", "--window-size=1200,1600", page],
-        capture_output=True, timeout=120, check=True,
+        capture_output=True,
+        timeout=120,
+        check=True,
     )
     data = shot.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+
+
+def test_report_needs_no_pandas(siso_logs, tmp_path):
+    """``report`` (and the report package ``reproduce`` uses) with pandas made unimportable."""
+    folder = next(p for p in sorted(siso_logs.iterdir()) if p.name.startswith("paper-fig3-compare"))
+    code = (
+        "import sys; sys.modules['pandas'] = None\n"
+        "sys.argv = ['ffotsmc', 'report', sys.argv[1], '--out', sys.argv[2]]\n"
+        "import ffotsmc_cli.report.runner, ffotsmc_cli.report.plan\n"
+        "from ffotsmc_cli.cli import main; main()"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code, str(folder), str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    check_page(tmp_path / "out" / "report.html", quick=False)

@@ -19,14 +19,18 @@ def _check_new_folder(out: Path) -> None:
 
 
 def reproduce(
-    out: Path = typer.Option(..., "--out", "-o", help="A new (or empty) folder for the report and every file."),
+    out: Path = typer.Option(
+        ..., "--out", "-o", help="A new (or empty) folder for the report and every file."
+    ),
     quick: bool = typer.Option(
         False, "--quick", help="Every step with small budgets and short runs (minutes on two cores)."
     ),
     only: str | None = typer.Option(
         None, "--only", help="A comma list of section keys to run (siso-fig3, table2-pybullet, ...)."
     ),
-    jobs: int | None = typer.Option(None, "--jobs", "-j", min=1, help="Parallel runs per step (default: cores)."),
+    jobs: int | None = typer.Option(
+        None, "--jobs", "-j", min=1, help="Parallel runs per step (default: cores)."
+    ),
 ) -> None:
     """Run the paper's evaluation end to end; write DIR/report.html (self-contained) and DIR/report.md.
 
@@ -47,7 +51,10 @@ def reproduce(
         known = [p.key for p in plans]
         unknown = [k for k in keys if k not in known]
         if unknown or not keys:
-            raise fail(f"--only: unknown section {', '.join(unknown) or '(none)'}; expected some of {', '.join(known)}")
+            raise fail(
+                f"--only: unknown section {', '.join(unknown) or '(none)'}; "
+                f"expected some of {', '.join(known)}"
+            )
         plans = [p for p in plans if p.key in keys]
     command = "ffotsmc " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     try:
@@ -65,9 +72,12 @@ def reproduce(
 
 def report(
     inputs: list[str] = typer.Argument(
-        ..., help="Logs (.mcap) or folders of them, sweep results (.sqlite), tuning folders, a reproduce folder."
+        ...,
+        help="Logs (.mcap) or folders of them, sweep results (.sqlite), tuning folders, a reproduce folder.",
     ),
-    out: Path = typer.Option(..., "--out", "-o", help="A new (or empty) folder for report.html and report.md."),
+    out: Path = typer.Option(
+        ..., "--out", "-o", help="A new (or empty) folder for report.html and report.md."
+    ),
 ) -> None:
     """The report of existing logs and sweep/tune results, without rerunning anything."""
     from ffotsmc_cli.report.inputs import InputError, build, classify

@@ -85,10 +85,9 @@ def classify(inputs: list[str]) -> list[tuple[str, Path, list[Path]]]:
             if logs:
                 out.append(("logs", p, logs))
                 continue
-            if sorted(p.glob("*-history.png")) or (sorted(p.glob("*.toml")) and not logs):
-                if sorted(p.glob("*.toml")):
-                    out.append(("tune", p, []))
-                    continue
+            if sorted(p.glob("*.toml")):
+                out.append(("tune", p, []))
+                continue
             raise InputError(f"{raw}: a folder with no .mcap logs, tuned configs or reproduction in it")
         if p.suffix == ".mcap":
             loose.setdefault(p.parent, []).append(p)
@@ -159,7 +158,9 @@ def _sweep_section(path: Path, key: str, out: Path) -> Section:
         sec = Section(key, f"Sweep {meta.get('name', path.stem)} ({path})")
         if meta.get("base_text"):
             sec.configs = [(f"{meta.get('base', 'base config')} (as stored)", sha256_text(meta["base_text"]))]
-        sec.machine = machine_of_log({"provenance": meta.get("provenance", "{}"), "version": meta.get("version", "?")})
+        sec.machine = machine_of_log(
+            {"provenance": meta.get("provenance", "{}"), "version": meta.get("version", "?")}
+        )
         t = time.monotonic()
         step = Step(command=f"ffotsmc sweep report {_q(path)} --format markdown")
         step.blocks = split_output(render_report(build_report(store), "markdown"))
@@ -188,7 +189,9 @@ def _tune_section(folder: Path, key: str, out: Path) -> Section:
     for png in sorted(folder.glob("*-history.png")):
         rel = f"figures/{key}-{png.name}"
         shutil.copyfile(png, out / rel)
-        step.blocks.append(Block("figure", rel, caption=f"{png.name}: the optimisation history `ffotsmc tune` drew"))
+        step.blocks.append(
+            Block("figure", rel, caption=f"{png.name}: the optimisation history `ffotsmc tune` drew")
+        )
     sec.about = (
         "The tables of these configs are made by running them: `ffotsmc compare "
         + " ".join(_q(p) for p in configs)

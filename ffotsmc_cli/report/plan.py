@@ -116,9 +116,21 @@ def evaluation(quick: bool, jobs: int) -> list[SectionPlan]:
             "SISO simulation, section 4.1 / Fig. 3",
             [
                 StepPlan(
-                    ["compare", "siso/paper-fig3", "--variants", ALL, "--format", "markdown",
-                     "--out", f"{TABLES}/siso-fig3.md", "--log-dir", f"{LOGS}/siso-fig3",
-                     "--plot", f"{FIGURES}/siso-fig3.png", *j],
+                    [
+                        "compare",
+                        "siso/paper-fig3",
+                        "--variants",
+                        ALL,
+                        "--format",
+                        "markdown",
+                        "--out",
+                        f"{TABLES}/siso-fig3.md",
+                        "--log-dir",
+                        f"{LOGS}/siso-fig3",
+                        "--plot",
+                        f"{FIGURES}/siso-fig3.png",
+                        *j,
+                    ],
                     out=f"{TABLES}/siso-fig3.md",
                     figures=[f"{FIGURES}/siso-fig3.png"],
                     files=[f"{TABLES}/siso-fig3.md", f"{LOGS}/siso-fig3/"],
@@ -143,8 +155,20 @@ def evaluation(quick: bool, jobs: int) -> list[SectionPlan]:
                 f"7-DOF experiment, section 4.2 / Table 2 and Fig. 6, simulated iiwa on {engine}",
                 [
                     StepPlan(
-                        ["compare", config, "--variants", ALL, "--format", "markdown",
-                         "--out", f"{TABLES}/{key}.md", "--log-dir", f"{LOGS}/{key}", *short, *j],
+                        [
+                            "compare",
+                            config,
+                            "--variants",
+                            ALL,
+                            "--format",
+                            "markdown",
+                            "--out",
+                            f"{TABLES}/{key}.md",
+                            "--log-dir",
+                            f"{LOGS}/{key}",
+                            *short,
+                            *j,
+                        ],
                         out=f"{TABLES}/{key}.md",
                         files=[f"{TABLES}/{key}.md", f"{LOGS}/{key}/"],
                     ),
@@ -162,13 +186,30 @@ def evaluation(quick: bool, jobs: int) -> list[SectionPlan]:
 
     # --- the shipped sweeps ----------------------------------------------------------------------
     sweeps = (
-        ("siso-montecarlo", "SISO Monte-Carlo robustness",
-         {"samples": 6}, {"run.duration_s": 1.0}, {}, "6 draws of 1 s instead of 40 of 2 s"),
-        ("siso-gain-mo-grid", "SISO grid: lambda1 = eta against the Mo error",
-         {}, {"run.duration_s": 1.0}, {"controller.lambda1": [5.0, 20.0], "controller.Mo": [0.5, 1.5]},
-         "a 2 x 2 grid (lambda1 = eta in {5, 20}, Mo x {0.5, 1.5}) of 1 s runs instead of 6 x 6 of 2 s"),
-        ("sim-iiwa-montecarlo", "Simulated iiwa Monte-Carlo robustness",
-         {"samples": 2}, {"run.duration_s": 2.0}, {}, "2 draws of 2 s instead of 20 of 37.5 s"),
+        (
+            "siso-montecarlo",
+            "SISO Monte-Carlo robustness",
+            {"samples": 6},
+            {"run.duration_s": 1.0},
+            {},
+            "6 draws of 1 s instead of 40 of 2 s",
+        ),
+        (
+            "siso-gain-mo-grid",
+            "SISO grid: lambda1 = eta against the Mo error",
+            {},
+            {"run.duration_s": 1.0},
+            {"controller.lambda1": [5.0, 20.0], "controller.Mo": [0.5, 1.5]},
+            "a 2 x 2 grid (lambda1 = eta in {5, 20}, Mo x {0.5, 1.5}) of 1 s runs instead of 6 x 6 of 2 s",
+        ),
+        (
+            "sim-iiwa-montecarlo",
+            "Simulated iiwa Monte-Carlo robustness",
+            {"samples": 2},
+            {"run.duration_s": 2.0},
+            {},
+            "2 draws of 2 s instead of 20 of 37.5 s",
+        ),
     )
     for name, title, changes, set_keys, axes, what in sweeps:
         sources: dict[str, str] = {}
@@ -186,8 +227,17 @@ def evaluation(quick: bool, jobs: int) -> list[SectionPlan]:
                 [
                     StepPlan(["sweep", sweep_arg, "--out", results, *j], files=[results]),
                     StepPlan(
-                        ["sweep", "report", results, "--format", "markdown",
-                         "--out", f"{TABLES}/sweep-{name}.md", "--plot", f"{FIGURES}/sweep-{name}.png"],
+                        [
+                            "sweep",
+                            "report",
+                            results,
+                            "--format",
+                            "markdown",
+                            "--out",
+                            f"{TABLES}/sweep-{name}.md",
+                            "--plot",
+                            f"{FIGURES}/sweep-{name}.png",
+                        ],
                         out=f"{TABLES}/sweep-{name}.md",
                         figures=[f"{FIGURES}/sweep-{name}.png"],
                         files=[f"{TABLES}/sweep-{name}.md"],
@@ -203,11 +253,26 @@ def evaluation(quick: bool, jobs: int) -> list[SectionPlan]:
 
     # --- the tuned comparison ---------------------------------------------------------------------
     tunings = (
-        ("siso-fig3", "siso/paper-fig3", 30, [], "SISO, eq. (36)", ["--set", "run.duration_s=1"], 3,
-         "3 trials per controller of 1 s runs instead of 30 of 5 s"),
-        ("sim-iiwa-10s", "sim-iiwa/assembly", 25, ["--set", "run.duration_s=10"],
-         "simulated iiwa, first 10 s of the assembly task", ["--set", "run.duration_s=1"], 2,
-         "2 trials per controller of 1 s runs instead of 25 of 10 s"),
+        (
+            "siso-fig3",
+            "siso/paper-fig3",
+            30,
+            [],
+            "SISO, eq. (36)",
+            ["--set", "run.duration_s=1"],
+            3,
+            "3 trials per controller of 1 s runs instead of 30 of 5 s",
+        ),
+        (
+            "sim-iiwa-10s",
+            "sim-iiwa/assembly",
+            25,
+            ["--set", "run.duration_s=10"],
+            "simulated iiwa, first 10 s of the assembly task",
+            ["--set", "run.duration_s=1"],
+            2,
+            "2 trials per controller of 1 s runs instead of 25 of 10 s",
+        ),
     )
     for key, config, trials, sets, what, quick_sets, quick_trials, quick_what in tunings:
         n = quick_trials if quick else trials
@@ -218,9 +283,24 @@ def evaluation(quick: bool, jobs: int) -> list[SectionPlan]:
                 f"Fair comparison: each controller tuned with the same budget ({what})",
                 [
                     StepPlan(
-                        ["tune", config, "--variants", ALL, "--trials", str(n), "--seed", "0", *chosen,
-                         "--out", f"{TUNE}/{key}", "--storage", f"sqlite:///{RESULTS}/tune-{key}.db",
-                         "--format", "markdown", "--quiet"],
+                        [
+                            "tune",
+                            config,
+                            "--variants",
+                            ALL,
+                            "--trials",
+                            str(n),
+                            "--seed",
+                            "0",
+                            *chosen,
+                            "--out",
+                            f"{TUNE}/{key}",
+                            "--storage",
+                            f"sqlite:///{RESULTS}/tune-{key}.db",
+                            "--format",
+                            "markdown",
+                            "--quiet",
+                        ],
                         figures=[f"{TUNE}/{key}/{v}-history.png" for v in (*SLIDING_MODE, "PID", "ADRC")],
                         files=[f"{TUNE}/{key}/", f"{RESULTS}/tune-{key}.db"],
                     )

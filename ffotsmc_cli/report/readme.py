@@ -3,7 +3,7 @@
 A table the tool printed is fenced in the README by two HTML comments (invisible on
 the rendered page)::
 
-    <!-- table: ffotsmc compare configs/siso/paper-fig3.toml --variants all,PID,ADRC --format markdown; check: run -->
+    <!-- table: ffotsmc compare configs/siso/paper-fig3.toml --format markdown; check: run -->
     |  | unit | FFOTSMCSPO | ...
     <!-- /table -->
 
@@ -70,7 +70,9 @@ def marked_tables(text: str) -> list[MarkedTable]:
     while i < len(lines):
         m = _OPEN.match(lines[i])
         if lines[i].startswith("<!-- table:") and m is None:
-            raise ReadmeError(f"line {i + 1}: a table marker is '<!-- table: ffotsmc ...; check: run|PATH -->'")
+            raise ReadmeError(
+                f"line {i + 1}: a table marker is '<!-- table: ffotsmc ...; check: run|PATH -->'"
+            )
         if m is None:
             i += 1
             continue
@@ -195,8 +197,11 @@ def main(args: list[str]) -> int:
                     print(p)
                 bad += bool(problems)
         return 1 if bad else 0
-    print("usage: python -m ffotsmc_cli.report.readme check [README.md]\n"
-          "       python -m ffotsmc_cli.report.readme record SOURCES.md -- ffotsmc COMMAND...", file=sys.stderr)
+    print(
+        "usage: python -m ffotsmc_cli.report.readme check [README.md]\n"
+        "       python -m ffotsmc_cli.report.readme record SOURCES.md -- ffotsmc COMMAND...",
+        file=sys.stderr,
+    )
     return 2
 
 

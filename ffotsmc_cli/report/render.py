@@ -25,7 +25,8 @@ _STYLE = """
 body { font-family: sans-serif; max-width: 78em; margin: 2em auto; padding: 0 1em; color: #222; }
 h1 { font-size: 1.6em; } h2 { font-size: 1.25em; margin-top: 2em; border-bottom: 1px solid #ccc; }
 pre { background: #f6f6f6; padding: 0.5em; overflow-x: auto; font-size: 0.85em; }
-pre.command { background: #eef3fb; border-left: 3px solid #4a78c2; white-space: pre-wrap; word-break: break-all; }
+pre.command { background: #eef3fb; border-left: 3px solid #4a78c2;
+  white-space: pre-wrap; word-break: break-all; }
 table { border-collapse: collapse; margin: 0.5em 0 1em 0; font-size: 0.85em; }
 th, td { border: 1px solid #bbb; padding: 0.2em 0.5em; text-align: right; }
 th:first-child, td:first-child { text-align: left; }
@@ -157,7 +158,7 @@ def render_html(rep: Report, folder: Path) -> str:
         f"<title>{e(rep.title)}</title>",
         f"<style>{_STYLE}</style></head><body>",
         f"<h1>{e(rep.title)}</h1>",
-        "<ul class=\"meta\">" + "".join(f"<li>{e(ln)}</li>" for ln in _summary_lines(rep, md=False)) + "</ul>",
+        '<ul class="meta">' + "".join(f"<li>{e(ln)}</li>" for ln in _summary_lines(rep, md=False)) + "</ul>",
     ]
     out.append("<h2>Contents</h2><ol>")
     for sec in rep.sections:
@@ -170,7 +171,9 @@ def render_html(rep: Report, folder: Path) -> str:
             out.append(f'<p class="quick">{e(_quick_caption(sec))}</p>')
         if sec.about:
             out.append(f"<p>{e(sec.about)}</p>")
-        out.append('<ul class="meta">' + "".join(f"<li>{e(ln)}</li>" for ln in _section_meta(rep, sec)) + "</ul>")
+        out.append(
+            '<ul class="meta">' + "".join(f"<li>{e(ln)}</li>" for ln in _section_meta(rep, sec)) + "</ul>"
+        )
         for step in sec.steps:
             out.append(f'<pre class="command">$ {e(step.command)}</pre>')
             cls = "status-" + step.status.replace(" ", "-")
@@ -198,10 +201,7 @@ def _html_block(block: Block, sec: Section, folder: Path) -> str:
         if data is None:
             return f'<p class="status-failed">figure {e(block.content)} is missing</p>'
         quick = f' <span class="quick">{e(_quick_caption(sec))}</span>' if sec.quick else ""
-        return (
-            f'<figure><img src="{data}" alt="{e(alt)}">'
-            f"<figcaption>{e(alt)}{quick}</figcaption></figure>"
-        )
+        return f'<figure><img src="{data}" alt="{e(alt)}"><figcaption>{e(alt)}{quick}</figcaption></figure>'
     return f"<pre>{e(block.content)}</pre>"
 
 

@@ -217,7 +217,9 @@ def _collect(step: Step, sp, folder: Path, base: str) -> None:  # noqa: ANN001 -
     if step.status != "done":
         err = (folder / f"{base}.stderr").read_text(encoding="utf-8", errors="replace").strip()
         if err and err != "(shown on the terminal)":
-            step.blocks.append(Block("text", "stderr (last lines):\n" + "\n".join(err.splitlines()[-10:]) + "\n"))
+            step.blocks.append(
+                Block("text", "stderr (last lines):\n" + "\n".join(err.splitlines()[-10:]) + "\n")
+            )
     for fig in sp.figures:
         if (folder / fig).is_file():
             step.blocks.append(Block("figure", fig, caption=f"{fig} ({step.command.split(' ')[1]})"))

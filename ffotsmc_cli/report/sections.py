@@ -108,8 +108,10 @@ class Report:
                             "exit_code": st.exit_code,
                             "wall_s": st.wall_s,
                             "files": st.files,
-                            "blocks": [{"kind": b.kind, "content": b.content, "caption": b.caption}
-                                       for b in st.blocks],
+                            "blocks": [
+                                {"kind": b.kind, "content": b.content, "caption": b.caption}
+                                for b in st.blocks
+                            ],
                         }
                         for st in s.steps
                     ],
@@ -146,8 +148,10 @@ class Report:
                         exit_code=st.get("exit_code"),
                         wall_s=st.get("wall_s"),
                         files=[str(f) for f in st.get("files", [])],
-                        blocks=[Block(str(b["kind"]), str(b["content"]), str(b.get("caption", "")))
-                                for b in st.get("blocks", [])],
+                        blocks=[
+                            Block(str(b["kind"]), str(b["content"]), str(b.get("caption", "")))
+                            for b in st.get("blocks", [])
+                        ],
                     )
                 )
             rep.sections.append(sec)
