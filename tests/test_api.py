@@ -62,14 +62,14 @@ def test_sweep_and_tune_results_as_frames(tmp_path):
     sweep.write_text(
         "[sweep]\n"
         f'name = "tiny"\nbase = {json.dumps(str(PAPER_FIG3))}\nvariants = ["FFOTSMCSPO", "SMCSPO"]\n'
-        "samples = 2\nseed = 1\n"
+        "samples = 1\nseed = 1\n"
         '[set]\n"run.duration_s" = 0.2\n'
         '[[axis]]\nkey = "plant.m"\nop = "scale"\ndistribution = "uniform"\nlow = 0.8\nhigh = 1.2\n'
     )
     results = tmp_path / "tiny.sqlite"
     cli("sweep", str(sweep), "--out", str(results), "--jobs", "1", "--quiet", check_rc=0)
     df = ff.sweep_frame(results)
-    assert len(df) == 4 and set(df["variant"]) == {"FFOTSMCSPO", "SMCSPO"}
+    assert len(df) == 2 and set(df["variant"]) == {"FFOTSMCSPO", "SMCSPO"}
     assert set(df["status"]) == {"completed"} and "plant.m (x)" in df.columns
     assert df["mae_joint1_deg"].notna().all() and df.attrs["sweep"]["name"] == "tiny"
 

@@ -69,10 +69,10 @@ def test_the_readme_siso_tables_are_what_the_tool_prints_now(siso_logs):
 
 
 def test_a_changed_cell_is_found(tmp_path):
-    text = README.read_text(encoding="utf-8").replace("0.0044745", "0.0044746", 1)
-    siso = next(t for t in marked_tables(text) if "siso/paper-fig3.toml" in t.command)
-    problems = check_table(siso, ROOT, tmp_path)
-    assert len(problems) == 1 and "0.0044746" in problems[0] and "0.0044745" in problems[0]
+    text = README.read_text(encoding="utf-8").replace("| 0.0010759 |", "| 0.0010758 |", 1)
+    table2 = next(t for t in marked_tables(text) if t.check != "run")
+    problems = check_table(table2, ROOT, tmp_path)
+    assert len(problems) == 1 and "0.0010758" in problems[0] and "0.0010759" in problems[0]
 
 
 def test_a_marker_without_its_end_or_command_is_refused():
@@ -142,10 +142,19 @@ def check_page(path: Path, quick: bool) -> _Page:
     return page
 
 
-def test_report_of_logs_is_one_self_contained_page(siso_logs, tmp_path):
+def test_report_of_logs_is_one_self_contained_page_made_without_pandas(siso_logs, tmp_path):
+    """``ffotsmc report`` of the README check's SISO logs, with pandas made unimportable
+    (the report package ``reproduce`` uses is imported too)."""
     folder = next(p for p in sorted(siso_logs.iterdir()) if p.name.startswith("paper-fig3-compare"))
     out = tmp_path / "report"
-    cli("report", str(folder), "--out", str(out), check_rc=0)
+    code = (
+        "import sys; sys.modules['pandas'] = None\n"
+        "sys.argv = ['ffotsmc', 'report', sys.argv[1], '--out', sys.argv[2]]\n"
+        "import ffotsmc_cli.report.runner, ffotsmc_cli.report.plan\n"
+        "from ffotsmc_cli.cli import main; main()"
+    )
+    r = subprocess.run([sys.executable, "-c", code, str(folder), str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
     page = check_page(out / "report.html", quick=False)
     assert page.tables == 1 and page.images == 1
     md = (out / "report.md").read_text()
@@ -153,7 +162,7 @@ def test_report_of_logs_is_one_self_contained_page(siso_logs, tmp_path):
     readme_siso = next(t for t in marked_tables(README.read_text()) if "siso/paper-fig3" in t.command)
     assert table_lines(md) == readme_siso.lines
     assert f"$ ffotsmc compare {folder / 'ADRC.mcap'}" in md
-    assert "AMD" in md or "Intel" in md or "cpu" in md.lower()
+    assert "Machine:" in md and "numpy" in md and "sha256" in md
     assert (out / "figures").is_dir() and list((out / "figures").glob("*.png"))
 
 
@@ -272,22 +281,3 @@ def test_the_report_opens_in_a_real_browser_without_a_network(interrupted, tmp_p
     )
     data = shot.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
-
-
-def test_report_needs_no_pandas(siso_logs, tmp_path):
-    """``report`` (and the report package ``reproduce`` uses) with pandas made unimportable."""
-    folder = next(p for p in sorted(siso_logs.iterdir()) if p.name.startswith("paper-fig3-compare"))
-    code = (
-        "import sys; sys.modules['pandas'] = None\n"
-        "sys.argv = ['ffotsmc', 'report', sys.argv[1], '--out', sys.argv[2]]\n"
-        "import ffotsmc_cli.report.runner, ffotsmc_cli.report.plan\n"
-        "from ffotsmc_cli.cli import main; main()"
-    )
-    r = subprocess.run(
-        [sys.executable, "-c", code, str(folder), str(tmp_path / "out")],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert r.returncode == 0, r.stderr
-    check_page(tmp_path / "out" / "report.html", quick=False)
