@@ -84,7 +84,7 @@ def test_sweep_and_tune_results_as_frames(tmp_path):
         "--set",
         "run.duration_s=0.2",
         "--out",
-        str(tmp_path / "best.toml"),
+        str(tmp_path / "tuned" / "best.toml"),
         "--storage",
         f"sqlite:///{db}",
         "--quiet",
@@ -95,6 +95,18 @@ def test_sweep_and_tune_results_as_frames(tmp_path):
     assert tf.loc[tf["number"] == 0, "origin"].item() == "config" and "controller.eta" in tf.columns
     with pytest.raises(FileNotFoundError):
         ff.tune_frame(tmp_path / "missing.db")
+
+    # The same files in a report, without rerunning: what `ffotsmc report` does (tests/test_reproduce.py).
+    from test_reproduce import check_page
+
+    from ffotsmc_cli.report.inputs import build
+
+    out = tmp_path / "report"
+    build([str(results), str(db), str(tmp_path / "tuned")], out, "ffotsmc report ...")
+    page = check_page(out / "report.html", quick=False)
+    assert page.tables >= 3 and page.images == 2  # the sweep's plot, the tuning's history
+    md = (out / "report.md").read_text()
+    assert f"$ ffotsmc sweep report {results} --format markdown" in md and "| SMCSPO |" in md
 
 
 def test_the_example_notebook_runs(tmp_path):

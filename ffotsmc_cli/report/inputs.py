@@ -11,7 +11,10 @@ Inputs, each a path:
 * a sweep results file (``.sqlite``): ``sweep report --format markdown`` and ``--plot``,
   with the machine the sweep recorded and the hash of its base config;
 * a tuning folder (``tune --variants ... --out FOLDER``: ``<VARIANT>.toml`` and
-  ``<VARIANT>-history.png``): the tuned configs and their optimisation histories.
+  ``<VARIANT>-history.png``): the tuned configs and their optimisation histories;
+* a tuning's Optuna storage (SQLite): one row per study, its variant, trials, the
+  objective of the config's own gains and the best one (this table is made by
+  ``ffotsmc report`` itself, and says so).
 
 Each table and figure is made here, in this process, by the same functions the
 commands call, and is preceded by that command, with the paths as given.
@@ -93,8 +96,12 @@ def classify(inputs: list[str]) -> list[tuple[str, Path, list[Path]]]:
             loose.setdefault(p.parent, []).append(p)
         elif _is_sweep_results(p):
             out.append(("sweep", p, []))
+        elif _tables(p) >= {"studies", "trials"}:
+            out.append(("studies", p, []))
         else:
-            raise InputError(f"{raw}: not a .mcap log, a sweep results file or a folder of them")
+            raise InputError(
+                f"{raw}: not a .mcap log, a sweep results file, a tuning's storage or a folder of them"
+            )
     for parent, logs in loose.items():
         out.append(("logs", parent, logs))
     return out
@@ -125,7 +132,7 @@ def _logs_section(folder: Path, logs: list[Path], key: str, out: Path) -> Sectio
     sec.steps.append(step)
     fig = f"figures/{key}.png"
     t = time.monotonic()
-    plot = Step(command=f"ffotsmc compare {args} --plot {fig}")
+    plot = Step(command=f"ffotsmc compare {args} --plot {_q(out / fig)}")
     try:
         plot_comparison([str(p) for p in logs], out / fig)
         plot.blocks, plot.status, plot.exit_code = [Block("figure", fig, caption=fig)], "done", 0
@@ -167,7 +174,7 @@ def _sweep_section(path: Path, key: str, out: Path) -> Section:
         step.status, step.exit_code, step.wall_s = "done", 0, time.monotonic() - t
         fig = f"figures/{key}.png"
         t = time.monotonic()
-        plot = Step(command=f"ffotsmc sweep report {_q(path)} --plot {fig}")
+        plot = Step(command=f"ffotsmc sweep report {_q(path)} --plot {_q(out / fig)}")
         try:
             plot_report(store, out / fig, None, True)
             plot.blocks, plot.status, plot.exit_code = [Block("figure", fig, caption=fig)], "done", 0
@@ -198,6 +205,39 @@ def _tune_section(folder: Path, key: str, out: Path) -> Section:
         + " --format markdown` (not run by `ffotsmc report`)."
     )
     sec.steps.append(step)
+    return sec
+
+
+def _studies_section(path: Path, key: str) -> Section:
+    """The studies of a tuning's Optuna storage: one row per study."""
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    url = f"sqlite:///{path.resolve()}"
+    sec = Section(key, f"Tuning studies in {path}")
+    t = time.monotonic()
+    lines = [
+        "| study | variant | objective | trials completed | config's gains (trial 0) | best | best trial |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for summary in optuna.get_all_study_summaries(url):
+        st = optuna.load_study(study_name=summary.study_name, storage=url)
+        done = [tr for tr in st.trials if tr.value is not None]
+        first = next((tr for tr in st.trials if tr.user_attrs.get("origin") == "config"), None)
+        best = min(done, key=lambda tr: tr.value) if done else None
+        lines.append(
+            f"| {summary.study_name} | {st.user_attrs.get('variant', '?')} | "
+            f"{st.user_attrs.get('objective', '?')} | {len(done)} | "
+            + (f"{first.value:.5g}" if first is not None and first.value is not None else "-")
+            + " | "
+            + (f"{best.value:.5g} | {best.number}" if best is not None else "- | -")
+            + " |"
+        )
+    step = Step(command=f"ffotsmc report {_q(path)}", status="done", exit_code=0)
+    step.blocks = [Block("table", "\n".join(lines) + "\n")]
+    step.wall_s = time.monotonic() - t
+    sec.steps.append(step)
+    sec.about = "Each study's objective (lower is better) for the config's own gains and the best trial's."
     return sec
 
 
@@ -244,6 +284,8 @@ def build(inputs: list[str], out: Path, command: str) -> Report:
             rep.sections.append(_logs_section(path, logs, _key(path, used), out))
         elif kind == "sweep":
             rep.sections.append(_sweep_section(path, _key(path, used), out))
+        elif kind == "studies":
+            rep.sections.append(_studies_section(path, _key(path, used)))
         else:
             rep.sections.append(_tune_section(path, _key(path, used), out))
     rep.wall_s = time.monotonic() - t
