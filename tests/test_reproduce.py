@@ -221,7 +221,8 @@ def test_ctrl_c_leaves_the_report_of_what_finished(interrupted):
     md = (out / "report.md").read_text()
     assert "interrupted by SIGINT" in md
     page = check_page(out / "report.html", quick=True)
-    assert page.tables >= 1 and page.images == 1
+    # Fig. 3, and the optimisation history of each study the tuning finished before the stop.
+    assert page.tables >= 1 and page.images >= 1
     blocks = split_output((out / "tables" / "siso-fig3.md").read_text())
     assert blocks[0].kind == "table"
     readme_siso = next(t for t in marked_tables(README.read_text()) if "siso/paper-fig3" in t.command)
@@ -243,7 +244,7 @@ def test_report_renders_a_reproduction_again(interrupted, tmp_path):
     again = tmp_path / "again"
     cli("report", str(out), "--out", str(again), check_rc=0)
     page = check_page(again / "report.html", quick=True)
-    assert page.images == 1
+    assert page.images == check_page(out / "report.html", quick=True).images
 
 
 def _chromium() -> str | None:

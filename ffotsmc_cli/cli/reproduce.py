@@ -18,7 +18,16 @@ def _check_new_folder(out: Path) -> None:
         raise fail(f"--out: {out} is not empty; give a new or empty folder")
 
 
+def _options_of(ctx: typer.Context, command: str) -> set[str]:
+    """The options of another command of this command line (``--repeats`` of compare)."""
+    root = ctx.find_root()
+    get = getattr(root.command, "get_command", None)
+    cmd = get(root, command) if get is not None else None
+    return {opt for p in (cmd.params if cmd is not None else []) for opt in p.opts}
+
+
 def reproduce(
+    ctx: typer.Context,
     out: Path = typer.Option(
         ..., "--out", "-o", help="A new (or empty) folder for the report and every file."
     ),
@@ -45,7 +54,7 @@ def reproduce(
 
     _check_new_folder(out)
     n = jobs or cores()
-    plans = evaluation(quick, n)
+    plans = evaluation(quick, n, repeats="--repeats" in _options_of(ctx, "compare"))
     if only is not None:
         keys = [k.strip() for k in only.split(",") if k.strip()]
         known = [p.key for p in plans]
@@ -65,7 +74,7 @@ def reproduce(
     typer.echo(f"           {out / 'report.md'}")
     typer.echo(f"ended      {rep.ending} in {rep.wall_s:.1f} s")
     if rep.ending.startswith("interrupted"):
-        raise typer.Exit(EXIT_INTERRUPTED)
+        raise typer.Exit(143 if "SIGTERM" in rep.ending else EXIT_INTERRUPTED)
     if rep.ending != "completed":
         raise typer.Exit(EXIT_RUN_FAILED)
 

@@ -5,7 +5,8 @@ report's folder with paths relative to it, so the command a report prints is the
 command that ran, and it can be pasted to make that result again:
 
 * section 4.1 / Fig. 3: ``compare siso/paper-fig3 --variants all,PID,ADRC`` with ``--plot``;
-* Table 2 on the PyBullet and on the MuJoCo iiwa: ``compare`` of the assembly task,
+* Table 2 on the PyBullet and on the MuJoCo iiwa: ``compare`` of the assembly task
+  (with ``--repeats`` where this version's ``compare`` has it: 5, or 2 with ``--quick``),
   then the Fig. 6-style error plot of its five sliding-mode logs (``compare LOGS --plot``);
 * the three shipped sweeps: ``sweep`` then ``sweep report --format markdown --plot``;
 * the tuned comparison: ``tune --variants all,PID,ADRC`` on the SISO case (30 trials)
@@ -104,8 +105,13 @@ def _fig6(log_folder: str, figure: str) -> Callable[[Path], list[str] | str]:
     return argv
 
 
-def evaluation(quick: bool, jobs: int) -> list[SectionPlan]:
-    """The sections of the paper's evaluation, full or ``quick``, with ``jobs`` workers."""
+#: Repeats per cell of Table 2 where ``compare`` has ``--repeats`` (full, quick).
+REPEATS = (5, 2)
+
+
+def evaluation(quick: bool, jobs: int, repeats: bool = False) -> list[SectionPlan]:
+    """The sections of the paper's evaluation, full or ``quick``, with ``jobs`` workers;
+    ``repeats``: this version's ``compare`` has ``--repeats N`` (repeated runs, intervals)."""
     j = ["--jobs", str(jobs)]
     secs: list[SectionPlan] = []
 
@@ -145,6 +151,8 @@ def evaluation(quick: bool, jobs: int) -> list[SectionPlan]:
 
     # --- section 4.2, Table 2, on both engines -------------------------------------------------
     short = ["--set", "run.duration_s=4"] if quick else []
+    if repeats:
+        short += ["--repeats", str(REPEATS[1] if quick else REPEATS[0])]
     for key, config, engine in (
         ("table2-pybullet", "sim-iiwa/assembly", "PyBullet"),
         ("table2-mujoco", "sim-iiwa-mujoco/assembly", "MuJoCo"),

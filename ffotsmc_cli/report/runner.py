@@ -10,8 +10,9 @@ Stopping: SIGINT or SIGTERM to ``reproduce`` is passed on once, as SIGINT, to th
 running step (a step in its own process group gets no second signal from the
 terminal, so a compare closes its logs and its workers as on a single Ctrl-C), whose
 partial output is kept; no further step starts, and the report says which steps ran,
-which was stopped and which never started. The report is rewritten after every step,
-so even a reproduction that is killed leaves the report of the steps before.
+which was stopped and which never started (``reproduce`` exits 130, 143 after
+SIGTERM). The report is rewritten after every step, so even a reproduction that is
+killed leaves the report of the steps before.
 A step's process is asked to die with ``reproduce`` (PR_SET_PDEATHSIG on Linux).
 """
 
