@@ -67,11 +67,42 @@ def render_markdown(rep: Report) -> str:
                     out.append(f"![{block.caption or Path(block.content).name}]({block.content})")
                     if sec.quick:
                         out += ["", f"*{_quick_caption(sec)}*"]
+                elif block.kind == "markdown":
+                    out += _markdown_lines(block.content)
                 else:
                     out += ["```", block.content.rstrip("\n"), "```"]
             if step.files:
                 out += ["", "Files: " + ", ".join(f"[{f}]({f})" for f in step.files)]
     return "\n".join(out) + "\n"
+
+
+def _markdown_lines(text: str) -> list[str]:
+    """The tool's markdown text inside a section: headings two levels down, one
+    paragraph per line."""
+    out: list[str] = []
+    for line in text.splitlines():
+        if not line.strip():
+            continue
+        out += ["##" + line if line.startswith("#") else line, ""]
+    return out[:-1]
+
+
+def _markdown_html(text: str) -> str:
+    """The same as HTML: ``#`` lines as headings, ``**bold**`` and ```code```."""
+    parts = []
+    for line in text.splitlines():
+        if not line.strip():
+            continue
+        level = len(line) - len(line.lstrip("#"))
+        body = html.escape(line.lstrip("#").strip())
+        body = re.sub(r"\*\*(.+?)\*\*", r"<strong>\1</strong>", body)
+        body = re.sub(r"`(.+?)`", r"<code>\1</code>", body)
+        if level:
+            h = min(6, level + 2)
+            parts.append(f"<h{h}>{body}</h{h}>")
+        else:
+            parts.append(f"<p>{body}</p>")
+    return "\n".join(parts)
 
 
 def _summary_lines(rep: Report, md: bool) -> list[str]:
@@ -202,6 +233,8 @@ def _html_block(block: Block, sec: Section, folder: Path) -> str:
             return f'<p class="status-failed">figure {e(block.content)} is missing</p>'
         quick = f' <span class="quick">{e(_quick_caption(sec))}</span>' if sec.quick else ""
         return f'<figure><img src="{data}" alt="{e(alt)}"><figcaption>{e(alt)}{quick}</figcaption></figure>'
+    if block.kind == "markdown":
+        return _markdown_html(block.content)
     return f"<pre>{e(block.content)}</pre>"
 
 

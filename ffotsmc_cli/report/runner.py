@@ -58,6 +58,7 @@ class _Stop:
         self.signal: int | None = None
         self.child: subprocess.Popen | None = None
         self._old: dict[int, object] = {}
+        self._sent_to: int | None = None
 
     def __enter__(self) -> _Stop:
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -72,9 +73,16 @@ class _Stop:
         if self.signal is not None:
             return
         self.signal = signum
-        if self.child is not None and self.child.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                self.child.send_signal(signal.SIGINT)
+        self.forward()
+
+    def forward(self) -> None:
+        """SIGINT to the running step, once per step."""
+        child = self.child
+        if child is None or child.pid == self._sent_to or child.poll() is not None:
+            return
+        self._sent_to = child.pid
+        with contextlib.suppress(ProcessLookupError):
+            child.send_signal(signal.SIGINT)
 
 
 def _say(text: str) -> None:
@@ -186,6 +194,8 @@ def _run_step(
             preexec_fn=arm,  # noqa: PLW1509 - arm() only calls prctl
         )
         stop.child = child
+        if stop.signal is not None:  # the stop came while the process was being started
+            stop.forward()
         try:
             code = child.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
@@ -209,9 +219,12 @@ def _collect(step: Step, sp, folder: Path, base: str) -> None:  # noqa: ANN001 -
     if sp.out and (folder / sp.out).is_file():
         text = (folder / sp.out).read_text(encoding="utf-8", errors="replace")
         printed = (folder / f"{base}.stdout").read_text(encoding="utf-8", errors="replace")
-        step.blocks = split_output(text) + [
-            b for b in split_output(printed) if b.kind == "text" and b.content.strip()
-        ]
+        # The tool's own markdown (a --format markdown file): its text is markdown too.
+        written = split_output(text)
+        if sp.out.endswith(".md"):
+            for b in written:
+                b.kind = "markdown" if b.kind == "text" else b.kind
+        step.blocks = written + [b for b in split_output(printed) if b.kind == "text" and b.content.strip()]
     else:
         printed = (folder / f"{base}.stdout").read_text(encoding="utf-8", errors="replace")
         step.blocks = split_output(printed)

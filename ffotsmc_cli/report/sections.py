@@ -24,7 +24,8 @@ STATUSES = ("done", "failed", "interrupted", "not run")
 @dataclass
 class Block:
     """A piece of a step's output: ``table`` (the tool's markdown table), ``text``
-    (lines as printed) or ``figure`` (a PNG, its path relative to the report)."""
+    (lines as printed), ``markdown`` (the tool's markdown text around its tables:
+    headings, bold lines) or ``figure`` (a PNG, its path relative to the report)."""
 
     kind: str
     content: str
