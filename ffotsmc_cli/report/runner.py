@@ -85,6 +85,10 @@ class _Stop:
             child.send_signal(signal.SIGINT)
 
 
+#: The command of a step made from the files of the steps before it, until they have run.
+_LATER = "(its command names the logs of the step before)"
+
+
 def _say(text: str) -> None:
     print(text, file=sys.stderr, flush=True)
 
@@ -123,8 +127,11 @@ def reproduce(
             (folder / rel).write_text(text, encoding="utf-8")
         configs = [(c, sha256_file(folder / c)) for c in plan.configs]
         sec = Section(plan.key, plan.title, quick=plan.quick, configs=configs, about=plan.about)
-        sec.steps = [Step(command="(not run)") for _ in plan.steps]
+        sec.steps = [
+            Step(command=shown_command(sp.argv) if isinstance(sp.argv, list) else _LATER) for sp in plan.steps
+        ]
         rep.sections.append(sec)
+    write_report(rep, folder)  # the plan, before anything runs
     total = sum(len(p.steps) for p in plans)
     t0 = time.monotonic()
     n = 0
@@ -138,7 +145,6 @@ def reproduce(
                     continue
                 argv = sp.argv(folder) if callable(sp.argv) else sp.argv
                 if isinstance(argv, str):  # nothing to run, and why
-                    step.command = "(not run)"
                     step.blocks = [Block("text", f"not run: {argv}\n")]
                     continue
                 step.command = shown_command(argv)
