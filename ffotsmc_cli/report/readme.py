@@ -137,9 +137,9 @@ def record(command: str, path: Path, root: Path) -> Path:
     it ran, then its output (without the line naming its log folder)."""
     from ffotsmc_cli.report.context import this_machine
 
+    m = this_machine()  # the checkout as the command starts: the code that makes the table
     with tempfile.TemporaryDirectory(prefix="ffotsmc-record-") as logs:
         out, wall = run_command(command, root, Path(logs))
-    m = this_machine()
     header = (
         f"<!-- command: {command} -->\n"
         f"<!-- recorded {datetime.now(UTC).strftime('%Y-%m-%d')} at commit {m.commit}, on {m.cpu} "
