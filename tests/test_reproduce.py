@@ -236,6 +236,7 @@ def test_ctrl_c_leaves_the_report_of_what_finished(interrupted):
         rep.sections[0].steps[0].command.startswith("ffotsmc compare siso/paper-fig3 --variants all,PID,ADRC")
     )
     assert "quick" in md.lower() and "sha256" in md and "Commit:" in md and "cores" in md
+    assert "README check: this table is the README's (README.md line" in md
     assert len(list((out / "logs" / "siso-fig3").glob("*/*.mcap"))) == 7
 
 

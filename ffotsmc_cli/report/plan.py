@@ -47,6 +47,9 @@ class StepPlan:
     figures: list[str] = field(default_factory=list)
     #: Files or folders (relative) the step writes, listed in the report.
     files: list[str] = field(default_factory=list)
+    #: The command of the README table (its marker, docs/reproduce.md) that the ``out``
+    #: table must equal; "" when there is none or this run is shortened.
+    readme: str = ""
 
 
 @dataclass
@@ -89,6 +92,11 @@ def _quick_sweep(name: str, changes: dict[str, Any], set_keys: dict[str, Any], a
         f"# [sweep] {changes}, [set] {set_keys}, axes {axes}.\n"
     )
     return header + tomli_w.dumps(doc)
+
+
+def _readme_command(config: str) -> str:
+    """The command of a comparison's table as the README's marker writes it."""
+    return f"ffotsmc compare configs/{config}.toml --variants {ALL} --format markdown"
 
 
 def _fig6(log_folder: str, figure: str) -> Callable[[Path], list[str] | str]:
@@ -140,6 +148,7 @@ def evaluation(quick: bool, jobs: int, repeats: bool = False) -> list[SectionPla
                     out=f"{TABLES}/siso-fig3.md",
                     figures=[f"{FIGURES}/siso-fig3.png"],
                     files=[f"{TABLES}/siso-fig3.md", f"{LOGS}/siso-fig3/"],
+                    readme=_readme_command("siso/paper-fig3"),
                 )
             ],
             quick="nothing shortened: the SISO case runs its full 5 s" if quick else "",
@@ -179,6 +188,7 @@ def evaluation(quick: bool, jobs: int, repeats: bool = False) -> list[SectionPla
                         ],
                         out=f"{TABLES}/{key}.md",
                         files=[f"{TABLES}/{key}.md", f"{LOGS}/{key}/"],
+                        readme="" if short else _readme_command(config),
                     ),
                     StepPlan(
                         _fig6(f"{LOGS}/{key}", f"{FIGURES}/{key}-fig6.png"),

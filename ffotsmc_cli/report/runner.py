@@ -218,6 +218,29 @@ def _run_step(
     return code, time.monotonic() - t
 
 
+def _readme_check(command: str, output: str) -> str:
+    """Whether the step's table is the README's table of ``command``, byte for byte."""
+    from ffotsmc_cli.report.readme import ReadmeError, marked_tables
+    from ffotsmc_cli.report.sections import table_lines
+
+    readme = Path(__file__).resolve().parents[2] / "README.md"
+    try:
+        found = [t for t in marked_tables(readme.read_text(encoding="utf-8")) if t.command == command]
+    except OSError:
+        return "README check: no README.md beside this installation\n"
+    except ReadmeError as exc:
+        return f"README check: README.md: {exc}\n"
+    if not found:
+        return ""  # the README publishes no table of this command
+    t = found[0]
+    if table_lines(output) == t.lines:
+        return f"README check: this table is the README's (README.md line {t.line_no}), byte for byte\n"
+    return (
+        f"README check: this table DIFFERS from the README's (README.md line {t.line_no}, "
+        f"made by `{command}`)\n"
+    )
+
+
 def _collect(step: Step, sp, folder: Path, base: str) -> None:  # noqa: ANN001 - a StepPlan
     """The step's output blocks: its --out file's tables and text, or what it printed;
     then its figures; and the files it wrote."""
@@ -240,6 +263,9 @@ def _collect(step: Step, sp, folder: Path, base: str) -> None:  # noqa: ANN001 -
             step.blocks.append(
                 Block("text", "stderr (last lines):\n" + "\n".join(err.splitlines()[-10:]) + "\n")
             )
+    said = _readme_check(sp.readme, text) if sp.readme and text else ""
+    if said:
+        step.blocks.append(Block("text", said))
     for fig in sp.figures:
         if (folder / fig).is_file():
             step.blocks.append(Block("figure", fig, caption=f"{fig} ({step.command.split(' ')[1]})"))
