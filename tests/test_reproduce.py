@@ -196,7 +196,7 @@ def interrupted(tmp_path_factory) -> tuple[Path, int]:
             "reproduce",
             "--quick",
             "--only",
-            "siso-fig3,tune-siso-fig3",
+            "siso-fig3,tune-sim-iiwa-10s",
             "--out",
             str(out),
         ],
