@@ -263,7 +263,7 @@ def _collect(step: Step, sp, folder: Path, base: str) -> None:  # noqa: ANN001 -
             step.blocks.append(
                 Block("text", "stderr (last lines):\n" + "\n".join(err.splitlines()[-10:]) + "\n")
             )
-    said = _readme_check(sp.readme, text) if sp.readme and text else ""
+    said = _readme_check(sp.readme, text) if sp.readme and text and step.status == "done" else ""
     if said:
         step.blocks.append(Block("text", said))
     for fig in sp.figures:
