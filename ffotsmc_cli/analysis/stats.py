@@ -149,3 +149,38 @@ __all__ = [
     "paired_wins",
     "wilson_interval",
 ]
+
+
+def median_interval(values: Iterable[float], confidence: float = CONFIDENCE) -> tuple[float, float, float]:
+    """A distribution-free interval of the median of ``values``: (low, high, coverage).
+
+    The order statistics x_(k) <= x_(n+1-k) of the n sorted values bracket the
+    population median with probability 1 - 2 P(B <= k - 1), B ~ Binomial(n, 1/2),
+    whatever the distribution (the sign-test interval; e.g. Conover, *Practical
+    Nonparametric Statistics*, 3rd ed., section 3.2). ``k`` is the largest with
+    P(B <= k - 1) <= (1 - confidence) / 2, so the coverage is at least
+    ``confidence``; it is returned, since it is above it by a step of the binomial.
+    Below n = 6 no pair reaches 95 %: then the range (k = 1) and its coverage
+    1 - 2^(1-n) (93.75 % at n = 5). Values may be inf (a run that did not complete,
+    ranked after every completed one); NaN is not a value. (nan, nan, nan) for none.
+    """
+    xs = sorted(float(v) for v in values)
+    n = len(xs)
+    if n == 0:
+        return math.nan, math.nan, math.nan
+    if any(math.isnan(v) for v in xs):
+        raise ValueError("median_interval: NaN is not a value (a failed run is inf)")
+    alpha = 1.0 - confidence
+    tail = 0.0  # P(B <= k - 1) for the k tried, exactly in integers over 2^n
+    k = 0
+    total = 2**n
+    acc = 0
+    for i in range(n // 2 + 1):
+        acc += math.comb(n, i)  # acc = sum_{j <= i} C(n, j)
+        if acc / total <= alpha / 2:
+            k, tail = i + 1, acc / total
+        else:
+            break
+    if k == 0:  # no pair reaches the confidence: the range
+        k, tail = 1, 1.0 / total
+    return xs[k - 1], xs[n - k], 1.0 - 2.0 * tail

@@ -241,6 +241,14 @@ def compare(
     hf_cutoff: float = typer.Option(
         20.0, "--hf-cutoff", help="Hz above which torque power counts as chattering (chattering_hf)."
     ),
+    repeats: int | None = typer.Option(
+        None,
+        "--repeats",
+        help="Run every variant N times, each repeat from a start within one encoder count of the "
+        "config's (the same for every variant): per cell the median and its 95 % interval, per row "
+        "how often each variant is best and the paper's order holds. One config only.",
+    ),
+    repeat_seed: int = typer.Option(0, "--repeat-seed", help="Seed of the repeats' starts."),
 ) -> None:
     """MAE table (eq. (37)) of several variants on one config, of several configs, or of finished logs;
     with --metrics, also chattering, control effort, peak error, settling and rise time."""
@@ -259,6 +267,16 @@ def compare(
         raise _fail(str(exc)) from None
     chosen = _metrics_arg(metrics, band, hf_cutoff)
     mae_only = chosen == ["mae"]  # the MAE table alone, exactly as without --metrics
+    if repeats is not None:
+        from ffotsmc_cli.cli.compare_repeats import compare_repeats
+
+        live_asked = spawn or connect is not None or serve or save is not None
+        if len(inputs) != 1 or inputs[0].endswith(".mcap"):
+            raise _fail("--repeats: takes one experiment config (repeats are runs, not finished logs)")
+        path, exp, _ = _load(inputs[0], sets)
+        compare_repeats(path, exp, _variants_arg(variants, exp), sets, repeats, repeat_seed, chosen, fmt,
+                        out, log_dir, jobs, plot, quiet, band, hf_cutoff, live_asked, _emit)  # fmt: skip
+        return
 
     def shown(table) -> str:  # noqa: ANN001 - a MaeTable, or the metrics' Report
         return render(table, fmt) if mae_only else M.render_report(table, fmt)

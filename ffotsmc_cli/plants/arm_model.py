@@ -54,7 +54,13 @@ from numpy.typing import ArrayLike, NDArray
 
 from ffotsmc_cli.config.types import ConfigError
 from ffotsmc_cli.jit import kernel, warm_up_with
-from ffotsmc_cli.plants.base import EXTERNAL_TORQUE, KINEMATICS, Plant
+from ffotsmc_cli.plants.base import (
+    EXTERNAL_TORQUE,
+    KINEMATICS,
+    UNQUANTISED_COUNTS_PER_REV,
+    Plant,
+    StartPosition,
+)
 
 #: Stand-in resolution for "no quantisation" (counts_per_rev = 0): 2^50 counts per
 #: revolution, 5.6e-15 rad, below what a float64 angle of order 1 resolves anyway.
@@ -331,6 +337,21 @@ class SimulatedArm(Plant):
     substeps: int
     position_min: NDArray[np.float64]
     position_max: NDArray[np.float64]
+
+    @classmethod
+    def start_position(cls, cfg: Any) -> StartPosition:
+        """``plant.initial_position``, known to one count of the joint encoder
+        (``plant.actuator.encoder_counts_per_rev``; an encoder without counts, 0, is
+        taken as :data:`UNQUANTISED_COUNTS_PER_REV`)."""
+        from ffotsmc_cli.config import per_joint
+
+        n = cfg.n_joints
+        counts = per_joint(cfg.actuator.encoder_counts_per_rev, n)
+        return StartPosition(
+            "plant.initial_position",
+            [float(v) for v in per_joint(cfg.initial_position, n)],
+            [2.0 * math.pi / (c if c > 0 else UNQUANTISED_COUNTS_PER_REV) for c in counts],
+        )
 
     # --- construction -------------------------------------------------------------
 

@@ -35,7 +35,7 @@ validates the table with it.
 from __future__ import annotations
 
 import abc
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -55,6 +55,25 @@ Clock = Literal["lockstep", "wall"]
 PLANTS = _PLANTS
 #: Entry-point group through which installed packages add plant types.
 ENTRY_POINT_GROUP = KINDS["plant"][1]
+
+
+#: Counts per revolution taken for a plant that measures its position exactly (the
+#: SISO plant, an arm with ``encoder_counts_per_rev = 0``) when its start needs a
+#: resolution: the 19-bit joint encoder of the simulated arms' default drive.
+UNQUANTISED_COUNTS_PER_REV = 2**19
+
+
+class StartPosition(NamedTuple):
+    """A plant's start as config keys see it (:meth:`Plant.start_position`)."""
+
+    #: The config key of the start position (``plant.initial_position``, ``plant.x0``).
+    key: str
+    #: Its value per joint (rad or m).
+    nominal: list[float]
+    #: One encoder count per joint (rad or m): the resolution of the start.
+    count: list[float]
+    #: The key takes one number, not a list (a single joint).
+    scalar: bool = False
 
 
 class PlantError(RuntimeError):
@@ -139,6 +158,13 @@ class Plant(abc.ABC):
         """What can be known of the plant's ``[plant]`` table without building the plant (a
         CAN arm: the interface, the DBC, the mapping against the limits); ValueError, one
         line. The config model calls it when it validates the table."""
+
+    @classmethod
+    def start_position(cls, cfg: Any) -> StartPosition | None:
+        """Where a run of this ``[plant]`` table starts and how finely a real rig could
+        know it, for ``compare --repeats`` (``run/repeats.py``); None: the plant has no
+        start to perturb (the default: then repeats are refused with one line)."""
+        return None
 
     def compiled_part(self) -> Any:
         """What the plant declares for a compiled lock-step tick (``run/lockstep.py``:

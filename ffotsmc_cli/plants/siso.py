@@ -31,7 +31,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from ffotsmc_cli.plants.base import EXTERNAL_TORQUE, Plant
+from ffotsmc_cli.plants.base import EXTERNAL_TORQUE, UNQUANTISED_COUNTS_PER_REV, Plant, StartPosition
 
 
 def sine(amplitude: float, frequency_rad_s: float, phase_rad: float = 0.0) -> Callable[[float], float]:
@@ -122,6 +122,12 @@ class SisoPlant(Plant):
     def from_config(cls, cfg: Any, h: float) -> SisoPlant:
         dist = disturbance_from_config(cfg.disturbance)
         return cls(cfg.m, cfg.c, h, dist, cfg.x0, cfg.v0, cfg.substeps)
+
+    @classmethod
+    def start_position(cls, cfg: Any) -> StartPosition:
+        """``plant.x0`` of eq. (36), known to one count of an encoder of
+        :data:`UNQUANTISED_COUNTS_PER_REV` counts (the plant itself measures exactly)."""
+        return StartPosition("plant.x0", [float(cfg.x0)], [2.0 * math.pi / UNQUANTISED_COUNTS_PER_REV], True)
 
     @classmethod
     def decoupled(cls, cfg: Any, n: int, h: float) -> SisoPlant:

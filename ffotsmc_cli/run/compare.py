@@ -248,14 +248,14 @@ def _parallel(tasks: list[tuple], jobs: int, update: Callable[[int, list[str]], 
     ctx = mp.get_context("fork")
     parent = os.getpid()
     out = Comparison()
-    by_variant: dict[str, RunResult] = {}
-    pending = list(tasks)
-    running: dict[Connection, tuple[mp.process.BaseProcess, tuple]] = {}
+    done: dict[int, RunResult] = {}  # by task index: a variant may run more than once (repeats)
+    pending = list(enumerate(tasks))
+    running: dict[Connection, tuple[mp.process.BaseProcess, int, tuple]] = {}
     stop_seen_at: float | None = None  # when the parent saw the stop
     stop_sent_at: float | None = None  # when it passed the stop on
 
     def finish(conn: Connection) -> None:
-        proc, task = running.pop(conn)
+        proc, i, task = running.pop(conn)
         try:
             kind, payload = conn.recv()
         except (EOFError, OSError):
@@ -264,7 +264,7 @@ def _parallel(tasks: list[tuple], jobs: int, update: Callable[[int, list[str]], 
         proc.join(timeout=STOP_GRACE_S)
         v, path = task[2], task[3]
         if kind == "ok":
-            by_variant[v] = payload
+            done[i] = payload
             if payload.status == "interrupted" and not stop.requested:
                 # A signal to the whole group (Ctrl-C in a terminal) reached this worker first.
                 stop.requested = "SIGTERM" if payload.reason.startswith("SIGTERM") else "SIGINT"
@@ -273,42 +273,42 @@ def _parallel(tasks: list[tuple], jobs: int, update: Callable[[int, list[str]], 
             status = (
                 "interrupted" if stop.requested and payload.startswith("KeyboardInterrupt") else "crashed"
             )
-            by_variant[v] = _failed(task[0], v, path, status, payload)
+            done[i] = _failed(task[0], v, path, status, payload)
         else:
             code = proc.exitcode
             how = f"killed by {signal.Signals(-code).name}" if code and code < 0 else f"exit code {code}"
             # Killed by the stop (before its run had a stop flag, or after the grace time).
             status = "interrupted" if stop.requested else "crashed"
-            by_variant[v] = _failed(task[0], v, path, status, f"worker process died ({how})")
+            done[i] = _failed(task[0], v, path, status, f"worker process died ({how})")
 
     with StopFlag() as stop:
         while pending or running:
             now = time.monotonic()
             if stop.requested and stop_seen_at is None:
                 out.stopped_by = stop.requested
-                out.not_run = [t[2] for t in pending]
+                out.not_run = [t[2] for _, t in pending]
                 pending.clear()
                 stop_seen_at = now
             if stop_seen_at is not None and stop_sent_at is None and now - stop_seen_at >= GROUP_GRACE_S:
                 stop_sent_at = now
-                for proc, _ in running.values():
+                for proc, _, _ in running.values():
                     with contextlib.suppress(ProcessLookupError):
                         os.kill(proc.pid, signal.SIGTERM)
             while pending and len(running) < jobs and not stop.requested:
-                task = pending.pop(0)
+                i, task = pending.pop(0)
                 recv, send = ctx.Pipe(duplex=False)
                 proc = ctx.Process(target=_worker, args=(send, parent, task), name=f"compare-{task[2]}")
                 proc.start()
                 send.close()
-                running[recv] = (proc, task)
-            update(len(by_variant), [t[2] for _, t in running.values()])
+                running[recv] = (proc, i, task)
+            update(len(done), [t[2] for _, _, t in running.values()])
             for conn in wait(list(running), timeout=0.1):
                 finish(conn)  # type: ignore[arg-type]
             if stop_sent_at is not None and time.monotonic() - stop_sent_at > STOP_GRACE_S:
-                for proc, _ in running.values():
+                for proc, _, _ in running.values():
                     proc.kill()
-    update(len(by_variant), [])
-    out.results = [by_variant[t[2]] for t in tasks if t[2] in by_variant]
+    update(len(done), [])
+    out.results = [done[i] for i in range(len(tasks)) if i in done]
     # A worker that died never said what its plant is: the same as its siblings'.
     model = next((r for r in out.results if r.joint_names), None)
     for r in out.results:
