@@ -165,6 +165,9 @@ def test_compare_repeats_on_the_siso_case_end_to_end(tmp_path):
         assert out["mae"][v]["joint1"] == sorted(logged)[1]  # the median of three
         assert out["mae_ci"][v]["joint1"] == [min(logged), max(logged)]
         assert len(set(logged)) == 3  # the starts differ, so do the runs
+    # The finished folder gives the same tables without rerunning.
+    again = json.loads(cli("compare", str(folder), "--format", "json", check_rc=0).stdout)
+    assert (again["repeats"], again["mae"], again["mae_ci"]) == (3, out["mae"], out["mae_ci"])
     # The paired starts: every variant of a repeat started at the same x0.
     x0 = {
         read_log(folder / "repeat-001" / f"{v}.mcap").config_text.split("plant.x0=")[1].split("\n")[0]
@@ -221,3 +224,8 @@ def test_bad_repeats_are_one_line(tmp_path, args, message):
 def test_repeats_of_finished_logs_are_refused(tmp_path):
     proc = cli("compare", str(tmp_path / "a.mcap"), "--repeats", "3")
     assert proc.returncode == 2 and "--repeats: takes one experiment config" in proc.stderr
+
+
+def test_a_folder_without_repeats_is_one_line(tmp_path):
+    proc = cli("compare", str(tmp_path))
+    assert proc.returncode == 2 and "holds no repeat-NNN folders" in proc.stderr

@@ -32,6 +32,7 @@ import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from ffotsmc_cli.analysis.stats import CONFIDENCE, median_interval, order_holds, wilson_interval
@@ -378,18 +379,54 @@ def tables_from_repeats(
     repeat, every repeat's table built as ``compare`` builds one run's (the other
     metrics read from the logs)."""
     from ffotsmc_cli.analysis.mae import candidate_from_result, comparison_table
-    from ffotsmc_cli.analysis.metrics import TITLES, report_from_results
+    from ffotsmc_cli.analysis.metrics import report_from_results
+
+    if list(metrics) == ["mae"]:
+        reports = [
+            (comparison_table([candidate_from_result(x, plant) for x in runs]), []) for runs in repeats
+        ]
+    else:
+        reports = []
+        for runs in repeats:
+            rep = report_from_results(runs, plant, metrics, band=band, cutoff_hz=cutoff_hz)
+            reports.append((rep.mae, rep.tables))
+    return _aggregate(reports, metrics)
+
+
+def tables_from_folder(
+    folder: str | Path, metrics: Sequence[str], *, band: float, cutoff_hz: float
+) -> tuple[list[RepeatTable], int]:
+    """The tables of a finished repeated comparison from its logs
+    (``FOLDER/repeat-NNN/*.mcap``, as ``compare --repeats`` writes them), and the
+    number of repeats found; ValueError (one line) for a folder that holds none."""
+    from ffotsmc_cli.analysis.mae import candidate_from_log, comparison_table
+    from ffotsmc_cli.analysis.metrics import report_from_logs
+    from ffotsmc_cli.logs import read_log
+
+    base = Path(folder)
+    subs = sorted(p for p in base.iterdir() if p.is_dir() and p.name.startswith("repeat-"))
+    runs = [sorted(str(f) for f in sub.glob("*.mcap")) for sub in subs]
+    runs = [r for r in runs if r]
+    if not runs:
+        raise ValueError(f"{base}: holds no repeat-NNN folders of logs (written by compare --repeats)")
+    reports = []
+    for paths in runs:
+        if list(metrics) == ["mae"]:
+            reports.append((comparison_table([candidate_from_log(read_log(p)) for p in paths]), []))
+        else:
+            rep = report_from_logs(paths, metrics, band=band, cutoff_hz=cutoff_hz)
+            reports.append((rep.mae, rep.tables))
+    return _aggregate(reports, metrics), len(runs)
+
+
+def _aggregate(reports: Sequence[tuple[Any, Sequence[Any]]], metrics: Sequence[str]) -> list[RepeatTable]:
+    """One :class:`RepeatTable` per metric from each repeat's (MAE table, other tables)."""
+    from ffotsmc_cli.analysis.metrics import TITLES
 
     per_metric: dict[str, list[dict[str, dict[str, float | None]]]] = {m: [] for m in metrics}
     layout: dict[str, tuple[list[str], list[str], dict[str, str], str]] = {}
     notes: list[str] = []
-    for r, runs in enumerate(repeats):
-        if list(metrics) == ["mae"]:
-            mae = comparison_table([candidate_from_result(x, plant) for x in runs])
-            tables: list[Any] = []
-        else:
-            rep = report_from_results(runs, plant, metrics, band=band, cutoff_hz=cutoff_hz)
-            mae, tables = rep.mae, rep.tables
+    for r, (mae, tables) in enumerate(reports):
         notes += [f"repeat {r}: {n}" for n in mae.notes]
         if "mae" in metrics:
             per_metric["mae"].append(mae.values)  # type: ignore[arg-type]

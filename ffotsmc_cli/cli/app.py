@@ -204,7 +204,9 @@ def _run_loaded(path, exp, text, variant, log, quiet, dry_run, gui, force, live_
 @app.command()
 def compare(
     inputs: list[str] = typer.Argument(
-        ..., help="One experiment config, several (one column each, by variant), or finished .mcap logs."
+        ...,
+        help="One experiment config, several (one column each, by variant), finished .mcap logs, "
+        "or the log folder of a finished compare --repeats.",
     ),
     variants: str | None = typer.Option(
         None,
@@ -281,6 +283,13 @@ def compare(
     def shown(table) -> str:  # noqa: ANN001 - a MaeTable, or the metrics' Report
         return render(table, fmt) if mae_only else M.render_report(table, fmt)
 
+    if len(inputs) == 1 and Path(inputs[0]).is_dir() and repeats is None:
+        from ffotsmc_cli.cli.compare_repeats import compare_folder
+
+        if sets:
+            raise _fail("--set: only for a config; finished logs cannot be changed")
+        compare_folder(Path(inputs[0]), chosen, fmt, out, band, hf_cutoff, _emit)
+        return
     logs = [i for i in inputs if i.endswith(".mcap")]
     if logs and len(logs) != len(inputs):
         raise _fail("compare takes configs or .mcap logs, not both")

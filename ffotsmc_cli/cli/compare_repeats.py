@@ -101,3 +101,24 @@ def compare_repeats(  # noqa: PLR0913 - the options of compare that apply
         except (LogError, OSError) as exc:
             raise _fail(f"--plot: {exc}", EXIT_RUN_FAILED) from None
         typer.echo(f"wrote {plot} (repeat 0)")
+
+
+def compare_folder(
+    folder: Path,
+    chosen: list[str],
+    fmt: str,
+    out: Path | None,
+    band: float,
+    hf_cutoff: float,
+    emit: Callable[[str, Path | None], None],
+) -> None:
+    """``compare FOLDER``: the tables of a finished ``compare --repeats`` from its logs."""
+    from ffotsmc_cli.analysis.repeats import render_repeats, tables_from_folder
+    from ffotsmc_cli.logs import LogError
+
+    try:
+        tables, n = tables_from_folder(folder, chosen, band=band, cutoff_hz=hf_cutoff)
+    except (LogError, OSError, ValueError) as exc:
+        raise _fail(str(exc)) from None
+    notes = [f"logs: {folder}"]
+    emit(render_repeats(tables, fmt, notes, {"band": band, "hf_cutoff_hz": hf_cutoff}), out)
