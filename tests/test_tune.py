@@ -54,8 +54,13 @@ def test_tuning_smcspo_beats_the_paper_gains(tuned: dict) -> None:
     study = _study(tuned["db"], "fig3")
     done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     assert len(study.trials) == 12 and len(done) == 12
-    assert done[0].user_attrs["origin"] == "config" and done[0].value == paper_mae  # trial 0: the paper's
-    assert study.best_value < 0.5 * paper_mae, (study.best_value, paper_mae)
+    # Trial 0 is the paper's gains; the default objective is dimensionless, each row's MAE
+    # over that of the config's gains (a geometric mean over rows): 1 exactly for trial 0.
+    assert done[0].user_attrs["origin"] == "config" and done[0].user_attrs["mae"]["joint1"] == paper_mae
+    assert done[0].value == 1.0
+    best = study.best_trial
+    assert best.value == pytest.approx(best.user_attrs["mae"]["joint1"] / paper_mae, rel=1e-14)  # one row
+    assert study.best_value < 0.5, (study.best_value, paper_mae)
     assert "importance controller." in tuned["stdout"] and (d / "best-history.png").stat().st_size > 1000
 
 
@@ -69,7 +74,7 @@ def test_the_written_config_validates_and_reproduces_the_best_trial(tuned: dict)
     cli("run", str(out), "--log", str(log), "-q", check_rc=0)
     best = _study(tuned["db"], "fig3").best_trial
     assert json.loads(read_log(log).end["mae"]) == best.user_attrs["mae"]
-    assert best.user_attrs["mae"]["joint1"] == best.value  # one row: the mean is the row
+    assert best.value < 1.0  # better than the config's gains
     # never replaced: the same command again finds the study done and --out taken
     r = cli(
         "tune", str(PAPER_FIG3), "--variant", "SMCSPO", "--trials", "12", "--set", SHORT,
@@ -93,7 +98,7 @@ def test_compare_of_several_configs_labels_columns_by_variant_in_the_papers_orde
     table = json.loads(r.stdout)
     assert list(table["mae"]) == ["TSMCSPO", "SMCSPO"]
     best = _study(tuned["db"], "fig3").best_trial
-    assert table["mae"]["SMCSPO"]["joint1"] == best.value
+    assert table["mae"]["SMCSPO"]["joint1"] == best.user_attrs["mae"]["joint1"]
     r = cli("compare", str(other), str(other))
     assert r.returncode == 2 and "one config per variant" in r.stderr and "Traceback" not in r.stderr
 

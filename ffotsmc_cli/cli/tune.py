@@ -30,7 +30,10 @@ def tune(  # noqa: PLR0913 - one option per knob of a tuning
     space: Path | None = typer.Option(None, "--space", help="Search space: a TOML file with [tune.space]."),
     sets: list[str] = typer.Option([], "--set", help=SET_HELP + " Fixed for every trial."),
     objective: str = typer.Option(
-        "mean", "--objective", help="'mean' over the MAE rows, or one row (joint1, z)."
+        "ratio",
+        "--objective",
+        help="'ratio': geometric mean over the rows of MAE / the config's gains' MAE (dimensionless); "
+        "'mean': the mean MAE over the rows (deg and mm added); or one row (joint1, z).",
     ),
     sweep: str | None = typer.Option(
         None, "--sweep", help="Robust tuning: draw this sweep file's random axes for every trial."
@@ -132,7 +135,7 @@ def _plan(config, variant, variants, sets, space, objective, sweep, draws, robus
     from ffotsmc_cli.config.overrides import parse_overrides
     from ffotsmc_cli.plants.base import KINEMATICS, plant_class
     from ffotsmc_cli.run.controllers import own_label, resolve, variant_list
-    from ffotsmc_cli.tune.objective import Objective, parse_objective, robust_draws
+    from ffotsmc_cli.tune.objective import OBJECTIVES, Objective, parse_objective, robust_draws
     from ffotsmc_cli.tune.space import check_space, default_space, load_space
 
     path = resolve_config(config).resolve() if resolve_config(config).exists() else resolve_config(config)
@@ -163,8 +166,8 @@ def _plan(config, variant, variants, sets, space, objective, sweep, draws, robus
     row, robust = parse_objective(objective, robust)
     rows = [f"joint{i + 1}" for i in range(exp.n_joints)]
     rows += ["x", "y", "z"] if KINEMATICS in cls.capabilities else []
-    if row != "mean" and row not in rows:
-        raise ConfigError(f"--objective: no row {row!r}; expected mean or one of {', '.join(rows)}")
+    if row not in OBJECTIVES and row not in rows:
+        raise ConfigError(f"--objective: no row {row!r}; expected ratio, mean or one of {', '.join(rows)}")
     if sweep is not None:
         ovs = robust_draws(sweep, draws, list(dict.fromkeys(p.key for ps in params.values() for p in ps)))
         obj = Objective(row, robust, ovs, sweep)

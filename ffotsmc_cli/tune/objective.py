@@ -1,7 +1,18 @@
 """What a trial is scored by: MAE of eq. (37), over rows, over Monte-Carlo draws.
 
-* ``mean`` (default): the mean over the rows of the MAE table (joints in deg,
-  or mm for a prismatic joint, then x, y, z in mm where the plant has them);
+* ``ratio`` (default): dimensionless. Each row's MAE over the MAE of the same row
+  with the config's own gains (the gains every variant shares before tuning),
+  combined as the geometric mean over the rows:
+
+      score = exp( (1/R) sum_r ln( MAE_r / MAE_r,config ) ),
+
+  so 1 is the config's gains, 0.5 halves the error on average, and a row in mm
+  weighs as much as a row in degrees (the ratio of two MAEs of one row has no
+  unit). The reference runs once per draw before the first trial; a config whose
+  own gains do not complete is refused for this objective;
+* ``mean``: the mean over the rows of the MAE table (joints in deg, or mm for a
+  prismatic joint, then x, y, z in mm where the plant has them): rows in degrees
+  and in millimetres are added as numbers;
 * a row name (``joint1``, ``z``): that row alone;
 * robust (``--sweep FILE --draws K``): the run is repeated on K draws of the sweep
   file's random axes (its ``[set]`` too), the same K draws, paired, for every
@@ -29,33 +40,51 @@ from ffotsmc_cli.config.types import ConfigError
 from ffotsmc_cli.sweep.runner import Task
 
 ROBUST = ("mean", "p90")
+#: The objectives that are not one row's MAE.
+OBJECTIVES = ("ratio", "mean")
 
 
 @dataclass(frozen=True)
 class Objective:
     """How rows become one number, and on which draws."""
 
-    row: str = "mean"
+    row: str = "ratio"
     robust: str = "mean"
     #: Each draw's overrides (a sweep's fixed keys, random axes and perturbation.seed);
     #: one empty draw for the plain objective.
     draws: tuple[tuple[Override, ...], ...] = ((),)
     #: Where the draws came from (for the report), e.g. "sweeps/siso-montecarlo, 8 draws".
     source: str = ""
+    #: ``ratio``: each draw's MAE rows with the config's own gains (``run_study`` fills it).
+    reference: tuple[dict[str, float], ...] | None = None
 
     @property
     def is_robust(self) -> bool:
         return len(self.draws) > 1 or bool(self.source)
 
     def describe(self) -> str:
-        rows = "mean MAE over rows (deg/mm)" if self.row == "mean" else f"MAE of {self.row}"
+        rows = {
+            "mean": "mean MAE over rows (deg/mm)",
+            "ratio": "geometric mean over rows of MAE / the config's gains' MAE (1 = the config's gains)",
+        }.get(self.row, f"MAE of {self.row}")
         if not self.is_robust:
             return rows
         agg = "mean" if self.robust == "mean" else "90th percentile"
         return f"{agg} over {len(self.draws)} draws ({self.source}) of the {rows}"
 
-    def score_row(self, mae: dict[str, float]) -> float:
-        """One run's score; NaN if the row is missing or not finite."""
+    def score_row(self, mae: dict[str, float], draw: int = 0) -> float:
+        """One run's score (of draw ``draw``); NaN if a row is missing or not finite."""
+        if self.row == "ratio":
+            if self.reference is None:
+                raise RuntimeError("the ratio objective is scored after its reference runs")
+            ref = self.reference[draw]
+            logs = []
+            for r, v0 in ref.items():  # the reference's row order: fixed
+                v = mae.get(r, math.nan)
+                if not (math.isfinite(v) and v > 0 and math.isfinite(v0) and v0 > 0):
+                    return math.nan
+                logs.append(math.log(v / v0))
+            return math.exp(math.fsum(logs) / len(logs)) if logs else math.nan
         if self.row == "mean":
             vals = list(mae.values())
             return float(np.mean(vals)) if vals and all(math.isfinite(v) for v in vals) else math.nan
@@ -110,7 +139,7 @@ def robust_draws(sweep_path: str, draws: int, space_keys: Sequence[str]) -> tupl
 def parse_objective(objective: str, robust: str) -> tuple[str, str]:
     row = objective.strip()
     if not row:
-        raise ConfigError("--objective: expected 'mean' or a row name (joint1, x, ...)")
+        raise ConfigError("--objective: expected 'ratio', 'mean' or a row name (joint1, x, ...)")
     if robust not in ROBUST:
         raise ConfigError(f"--robust: expected mean or p90, got {robust!r}")
     return row, robust
@@ -119,11 +148,11 @@ def parse_objective(objective: str, robust: str) -> tuple[str, str]:
 def rows_score(rows: Sequence[dict[str, Any]], objective: Objective) -> tuple[float | None, str]:
     """All of a trial's rows -> (score, "") or (None, why it failed)."""
     scores = []
-    for r in rows:
+    for d, r in enumerate(rows):
         if r.get("status") != "completed":
-            return None, f"draw {r.get('point', 0)}: {r.get('status')}: {r.get('reason', '')}".rstrip(": ")
-        s = objective.score_row(r["mae"])
+            return None, f"draw {d}: {r.get('status')}: {r.get('reason', '')}".rstrip(": ")
+        s = objective.score_row(r["mae"], d)
         if not math.isfinite(s):
-            return None, f"draw {r.get('point', 0)}: MAE not finite"
+            return None, f"draw {d}: MAE not finite"
         scores.append(s)
     return objective.aggregate(scores), ""

@@ -311,6 +311,11 @@ def run_study(
         # One pool for the whole study (its workers forked once), as large as a batch can be.
         local = LocalPool(jobs, spec.trials) if jobs > 1 and not scheduler else None
         with StopFlag() as stop, _Heartbeat(study._storage) as beat, local or contextlib.nullcontext():  # noqa: SLF001
+            if spec.objective.row == "ratio" and spec.objective.reference is None:
+                spec.objective = _with_reference(spec, local, scheduler, stop)
+                if stop.requested:
+                    outcome.stopped_by = stop.signum
+                    return outcome
             tuner = _Tuner(spec, study, jobs, scheduler, stop, beat, outcome, on_trial, local)
             while counted(study) < spec.trials and not stop.requested and outcome.lost is None:
                 tuner.run_batch(min(tuner.jobs, spec.trials - counted(study)))
@@ -318,6 +323,35 @@ def run_study(
     finally:
         outcome.wall_s = time.monotonic() - started
     return outcome
+
+
+def _with_reference(
+    spec: TuneSpec, pool: LocalPool | None, scheduler: str | None, stop: StopFlag
+) -> Objective:
+    """The ratio objective with its reference: the config's own gains on every draw
+    (``tune/objective.py``); ConfigError when one of those runs does not complete."""
+    obj = spec.objective
+    tasks = [
+        dataclasses.replace(t, point=d)
+        for d, t in enumerate(
+            obj.tasks(str(spec.base), spec.variant, spec.fixed, [], f"tune-{spec.study_name}-ref")
+        )
+    ]
+    done, lost = _execute(tasks, pool, scheduler, stop)
+    if stop.requested:
+        return obj
+    got = {r["point"]: r for r in done}
+    ref = []
+    for d in range(len(tasks)):
+        row = got.get(d)
+        if row is None or row.get("status") != "completed" or not row.get("mae"):
+            why = lost or ("not run" if row is None else f"{row.get('status')}: {row.get('reason', '')}")
+            raise ConfigError(
+                f"--objective ratio: {spec.variant} with the config's own gains did not complete "
+                f"draw {d} ({why}); the ratio needs them, use --objective mean"
+            )
+        ref.append(dict(row["mae"]))
+    return dataclasses.replace(obj, reference=tuple(ref))
 
 
 @dataclass
@@ -406,7 +440,8 @@ class _Tuner:
             trial.set_user_attr("mae", rows[0]["mae"])  # draw 0 (the plain objective: the run)
         trial.set_user_attr("wall_s", sum(float(r.get("wall_s") or 0.0) for r in rows))
         if len(rows) > 1:
-            trial.set_user_attr("scores", [objective.score_row(r["mae"]) for r in rows if r.get("mae")])
+            scores = [objective.score_row(r["mae"], d) for d, r in enumerate(rows) if r.get("mae")]
+            trial.set_user_attr("scores", scores)
         if value is not None and not math.isfinite(value):
             state, value = type(state).FAIL, None
         if value is None:
@@ -422,5 +457,5 @@ class _Tuner:
 
 def score_mean(rows: Sequence[dict[str, Any]], objective: Objective) -> float:
     """The running value the pruner sees: the mean of the draws' scores so far."""
-    vals = [objective.score_row(r["mae"]) for r in rows]
+    vals = [objective.score_row(r["mae"], d) for d, r in enumerate(rows)]
     return float(sum(vals) / len(vals))
