@@ -305,6 +305,10 @@ ControllerTable = Annotated[
 class ObserverConfig(_Model):
     """[observer]: SPO (16) gains; unset g1, g2 follow the design rule of (17)."""
 
+    #: false: the SPO ablation. The observer runs as (16) with psi^ held at 0 (its
+    #: correction gain L_3 = 0), so (27) compensates no perturbation; everything else,
+    #: x^1 and x^2 included, follows the same equations (control/observer.py).
+    enabled: bool = True
     eps: PositiveList = Field(default_factory=lambda: [1e-3])
     g1: PositiveList | None = None
     g2: PositiveList | None = None

@@ -339,6 +339,7 @@ class SlidingModeController(Controller):
         spo: SPOGains | None = None,
         memory: int = PAPER_MEMORY,
         label: str = "FFOTSMCSPO",
+        estimate_perturbation: bool = True,
     ) -> None:
         n = gains.eta.size
         self.gains = gains
@@ -352,7 +353,7 @@ class SlidingModeController(Controller):
             memory,
             caputo=np.repeat([1, 1, 0], n),
         )
-        self.spo = SlidingPerturbationObserver(spo or SPOGains.design(gains.eta), h)
+        self.spo = SlidingPerturbationObserver(spo or SPOGains.design(gains.eta), h, estimate_perturbation)
         mo_eta = gains.mo * gains.eta
         par = np.empty((_N_PAR, n))
         par[_LAMBDA1], par[_R1], par[_R2] = gains.lambda1, self.r1, self.r2
@@ -388,7 +389,10 @@ class SlidingModeController(Controller):
             g1=None if o.g1 is None else per_joint(o.g1, n),
             g2=None if o.g2 is None else per_joint(o.g2, n),
         )
-        return cls(c.orders_for(variant), gains, exp.run.sample_time_s, spo, c.memory, label=variant)
+        return cls(
+            c.orders_for(variant), gains, exp.run.sample_time_s, spo, c.memory, label=variant,
+            estimate_perturbation=o.enabled,
+        )  # fmt: skip
 
     @classmethod
     def labels(cls, cfg: Any) -> tuple[str, ...]:
@@ -436,7 +440,10 @@ class SlidingModeController(Controller):
 
     def metadata(self) -> dict[str, str]:
         o = self.orders.per_joint(self.n)
-        return {"orders": json.dumps({k: v.tolist() for k, v in o.items()})}
+        out = {"orders": json.dumps({k: v.tolist() for k, v in o.items()})}
+        if not self.spo.estimate_perturbation:
+            out["observer"] = "psi_hat held at 0 ([observer] enabled = false)"
+        return out
 
 
 @warm_up_with

@@ -351,7 +351,7 @@ class SlidingPerturbationObserver:
     calls the same function.
     """
 
-    def __init__(self, gains: SPOGains, h: float) -> None:
+    def __init__(self, gains: SPOGains, h: float, estimate_perturbation: bool = True) -> None:
         self.gains = gains
         self.h = float(h)
         n = gains.eta.size
@@ -359,6 +359,12 @@ class SlidingPerturbationObserver:
         self.L = np.stack(
             [discrete_gains(gains.eta[j], gains.g1[j], gains.g2[j], gains.eps[j], h) for j in range(n)]
         )  # (n, 3)
+        #: False: the ablation (``[observer] enabled = false``). L_3 = 0, so psi^ keeps its
+        #: start value 0 at every update; x^1, x^2 follow (16) with psi^ = 0, and x^3 = eta x^2
+        #: by (15). The same compiled update runs, so nothing else changes.
+        self.estimate_perturbation = bool(estimate_perturbation)
+        if not self.estimate_perturbation:
+            self.L[:, 2] = 0.0
         #: Per joint: eta, the correction gains L_1..L_3, eps (rows).
         self.par = np.ascontiguousarray(np.vstack([gains.eta, self.L.T, gains.eps]))
         #: The estimates, rows x^1, x^2, psi^, x^3.
