@@ -131,20 +131,38 @@ def sweep_report(
         None, "--row", metavar="TEXT", help="Plot one row (joint1, x, ...) instead of all."
     ),
     force: bool = typer.Option(False, "--force", help="Replace the --plot picture if it exists."),
+    metric: str = typer.Option(
+        "mae",
+        "--metric",
+        metavar="TEXT",
+        help="The quantity to report: mae, peak, or a metric the sweep recorded ([sweep] metrics).",
+    ),
+    versus: str | None = typer.Option(
+        None,
+        "--versus",
+        metavar="TEXT",
+        help="With --plot: every run as a point, this quantity (x) against --metric (y), "
+        "e.g. --metric chattering --versus mae.",
+    ),
 ) -> None:
     """Medians with bootstrap intervals, paired win rates and ratios, and where the paper's ranking holds."""
     from ffotsmc_cli.config import ConfigError
-    from ffotsmc_cli.sweep.report import build_report, plot_report, render_report
+    from ffotsmc_cli.sweep.report import build_report, plot_report, plot_versus, render_report
     from ffotsmc_cli.sweep.store import ResultStore
 
     if fmt not in ("table", "markdown", "csv", "json"):
         raise fail(f"--format: expected table, markdown, csv or json, got {fmt!r}")
+    if versus is not None and plot is None:
+        raise fail("--versus: draws a plot; give --plot FILE.png")
     try:
         store = ResultStore.open_existing(results)
     except ConfigError as exc:
         raise fail(str(exc)) from None
     try:
-        rep = build_report(store)
+        try:
+            rep = build_report(store, metric)
+        except ValueError as exc:
+            raise fail(str(exc)) from None
         text = render_report(rep, fmt)
         if out is None:
             typer.echo(text, nl=False)
@@ -163,7 +181,10 @@ def sweep_report(
             if plot.exists() and not force:
                 raise fail(f"--plot: {plot} exists; give --force to replace it")
             try:
-                plot_report(store, plot, row, force)
+                if versus is not None:
+                    plot_versus(store, plot, metric, versus, row, force)
+                else:
+                    plot_report(store, plot, row, force, metric)
             except FileExistsError:
                 raise fail(f"--plot: {plot} exists; give --force to replace it") from None
             except ValueError as exc:

@@ -69,6 +69,7 @@ def _meta(sweep: Sweep, plant_type: str) -> dict[str, str]:
         "variants": json.dumps(sweep.variants),
         "plant": plant_type,
         "samples": str(sweep.samples),
+        "metrics": json.dumps(sweep.metrics),
         "grid_axes": json.dumps([a.key for a in sweep.grid]),
         "random_axes": json.dumps([a.key for a in sweep.random]),
         "version": __version__,
@@ -158,6 +159,7 @@ def run_sweep(
             p.overrides,
             None if log_dir is None else str(log_dir),
             f"{sweep.name}-{tag}",
+            tuple(sweep.metrics),
         )
         for p in points
         for v in sweep.variants

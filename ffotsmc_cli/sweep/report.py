@@ -22,6 +22,11 @@ worker lost) are counted but left out, as are points a resumed sweep has not run
   by the chosen ranges and spacing, not a sampling estimate, so its interval is
   only what it would be if the cells were a random sample.
 
+Any metric a sweep recorded (``[sweep] metrics``: chattering, effort, settling,
+...; ``analysis/metrics.py``) can take the MAE's place (``--metric``), with the same
+statistics; a run whose value is missing or not finite (a settling time never
+reached) counts on that row as a run that did not complete.
+
 A 2-D grid also gets a map of the winner and of the FFOTSMCSPO / TSMCSPO ratio
 (``--plot``); other sweeps get the per-variant distributions.
 """
@@ -90,6 +95,38 @@ class Report:
     #: (when, provenance) of the machine that wrote the results: "created", then one
     #: entry per resume on a machine that differed (logs/provenance.py)
     machines: list[tuple[str, dict[str, Any]]] = field(default_factory=list)
+    #: The quantity reported: "mae" or another metric of ``analysis/metrics.py``.
+    metric: str = "mae"
+
+    @property
+    def quantity(self) -> str:
+        return "MAE" if self.metric == "mae" else self.metric
+
+
+def metric_runs(store: ResultStore, metric: str = "mae") -> list[dict[str, Any]]:
+    """The store's runs with ``metric``'s values in the place of the MAE (module
+    docstring); ValueError (one line) for a metric the sweep did not record."""
+    runs = store.runs()
+    if metric == "mae":
+        return runs
+    from ffotsmc_cli.analysis.metrics import METRICS
+
+    if metric not in METRICS:
+        raise ValueError(f"--metric: expected one of {', '.join(METRICS)}, got {metric!r}")
+    recorded = json.loads(store.meta().get("metrics", "[]") or "[]")
+    if metric == "peak":
+        return [r | {"mae": r["max_error"]} for r in runs]
+    if metric not in recorded:
+        have = ", ".join(["mae", "peak", *recorded])
+        raise ValueError(
+            f"--metric: this sweep did not record {metric} (it has {have}); "
+            f"add it to [sweep] metrics and run the sweep again"
+        )
+    out = []
+    for r in runs:
+        vals = r.get("metrics", {}).get(metric, {})
+        out.append(r | {"mae": {k: (math.nan if v is None else v) for k, v in vals.items()}})
+    return out
 
 
 def _ordered_rows(names: set[str]) -> list[str]:
@@ -109,13 +146,18 @@ def _is_grid(meta: dict[str, str]) -> bool:
     return bool(grid) and not random and int(meta.get("samples", "1")) == 1
 
 
-def build_report(store: ResultStore) -> Report:
+def build_report(store: ResultStore, metric: str = "mae") -> Report:
+    from ffotsmc_cli.analysis.metrics import units as metric_units
+
     meta = store.meta()
     variants: list[str] = json.loads(meta["variants"])
-    runs = store.runs()
+    runs = metric_runs(store, metric)
     n_points = len(store.points())
     rows = _ordered_rows({r for run in runs for r in run["mae"]})
+    joints = [r for r in rows if r.startswith("joint")]
     units = {r: "deg" if r.startswith("joint") else "mm" for r in rows}
+    if metric != "mae":
+        units.update(metric_units(metric, [True] * len(joints), any(r in CARTESIAN_ROWS for r in rows)))
     counts: dict[str, dict[str, int]] = {v: {} for v in variants}
     mae: dict[str, dict[int, dict[str, float]]] = {v: {} for v in variants}
     #: variant -> points where the run did not complete (a loss in every pairing)
@@ -226,6 +268,7 @@ def build_report(store: ResultStore) -> Report:
         losses=losses,
         share_label="share of designed cells" if _is_grid(meta) else "share of points",
         machines=_machines(meta),
+        metric=metric,
     )
 
 
@@ -323,11 +366,11 @@ def render_report(rep: Report, fmt: str) -> str:
             table(["item", "value"], [[k, v] for k, v in provenance_rows(prov)])
     else:
         out += ["Machine: not recorded (a results file from an older version)", ""]
-    heading("Median MAE [95 % bootstrap interval] over each variant's completed runs (n)")
+    heading(f"Median {rep.quantity} [95 % bootstrap interval] over each variant's completed runs (n)")
     median_table(rep.medians)
     n_common = next((m[r][0] for m in rep.common_medians.values() for r in rep.rows), 0)
     heading(
-        f"Median MAE [95 % bootstrap interval] on the common set: the {n_common} points "
+        f"Median {rep.quantity} [95 % bootstrap interval] on the common set: the {n_common} points "
         "where every variant completed (n)"
     )
     median_table(rep.common_medians)
@@ -349,7 +392,8 @@ def render_report(rep: Report, fmt: str) -> str:
     unit = "designed cells" if rep.share_label == "share of designed cells" else "points"
     heading(
         f"Paired comparison: A wins, as a share of {unit} [95 % Wilson interval] (a run that did not "
-        "complete loses; points where neither completed not counted), and the geometric-mean MAE "
+        "complete loses; points where neither completed not counted), and the geometric-mean "
+        f"{rep.quantity} "
         "ratio A/B [95 % bootstrap interval] where both completed (n)"
     )
     body = []
@@ -372,6 +416,7 @@ def _as_json(rep: Report) -> dict[str, Any]:
         "name": rep.name,
         "points": rep.n_points,
         "variants": rep.variants,
+        "metric": rep.metric,
         "units": rep.units,
         "counts": rep.counts,
         "median_mae": {
@@ -459,7 +504,9 @@ def _as_csv(rep: Report) -> str:
 # --- plots ---------------------------------------------------------------------------------
 
 
-def plot_report(store: ResultStore, path: str | Path, row: str | None = None, force: bool = False) -> None:
+def plot_report(
+    store: ResultStore, path: str | Path, row: str | None = None, force: bool = False, metric: str = "mae"
+) -> None:
     """A 2-D grid: winner map and FFOTSMCSPO / TSMCSPO ratio; else per-variant distributions.
     An existing picture is never replaced unless ``force`` (FileExistsError)."""
     import matplotlib
@@ -470,14 +517,16 @@ def plot_report(store: ResultStore, path: str | Path, row: str | None = None, fo
     meta = store.meta()
     variants: list[str] = json.loads(meta["variants"])
     grid_axes = json.loads(meta.get("grid_axes", "[]"))
-    runs = [r for r in store.runs() if r["status"] == "completed"]
+    runs = [r for r in metric_runs(store, metric) if r["status"] == "completed"]
     rows = _ordered_rows({k for r in runs for k in r["mae"]})
     if row is not None and row not in rows:
         raise ValueError(f"--row: {row!r} is not a row of this sweep ({', '.join(rows)})")
     if len(grid_axes) == 2 and int(meta.get("samples", "1")) == 1:
         fig = _grid_maps(plt, store, runs, variants, rows, row, grid_axes)
     else:
-        fig = _distributions(plt, runs, variants, rows if row is None else [row], meta.get("name", ""))
+        quantity = "MAE" if metric == "mae" else metric
+        shown = rows if row is None else [row]
+        fig = _distributions(plt, runs, variants, shown, meta.get("name", ""), quantity)
     try:
         with open(path, "wb" if force else "xb") as fh:
             fig.savefig(fh, format="png", dpi=120)
@@ -496,7 +545,9 @@ def _score(mae: dict[str, float], rows: list[str], row: str | None) -> float:
     return math.exp(float(np.mean([math.log(v) for v in vals])))
 
 
-def _distributions(plt: Any, runs: list[dict], variants: list[str], rows: list[str], name: str) -> Any:
+def _distributions(
+    plt: Any, runs: list[dict], variants: list[str], rows: list[str], name: str, quantity: str = "MAE"
+) -> Any:
     ncol = min(len(rows), 5)
     nrow = math.ceil(len(rows) / ncol)
     fig, axes = plt.subplots(nrow, ncol, figsize=(3.2 * ncol, 3.0 * nrow), squeeze=False)
@@ -513,7 +564,7 @@ def _distributions(plt: Any, runs: list[dict], variants: list[str], rows: list[s
         ax.set_title(f"{r} ({'deg' if r.startswith('joint') else 'mm'})", fontsize=9)
     for ax in list(axes.flat)[len(rows) :]:
         ax.set_visible(False)
-    fig.suptitle(f"MAE per variant over the sweep {name}", fontsize=10)
+    fig.suptitle(f"{quantity} per variant over the sweep {name}", fontsize=10)
     fig.tight_layout()
     return fig
 
@@ -559,3 +610,75 @@ def _grid_maps(
         ax.set_ylabel(labels[1], fontsize=8)
     fig.tight_layout()
     return fig
+
+
+def plot_versus(
+    store: ResultStore,
+    path: str | Path,
+    metric: str,
+    versus: str,
+    row: str | None = None,
+    force: bool = False,
+) -> None:
+    """Every completed run as a point: ``versus`` (x) against ``metric`` (y), on ``row``
+    or the geometric mean over the rows both have (the joints, for a torque metric),
+    log-log; one colour per variant and, on a sweep with grid axes, one marker per
+    grid value (e.g. ``observer.enabled``): a trade-off such as accuracy against
+    chattering, a cloud per controller over the sweep's draws."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    meta = store.meta()
+    variants: list[str] = json.loads(meta["variants"])
+    grid_keys = [k for keys in json.loads(meta.get("grid_axes", "[]")) for k in keys[:1]]
+    xs = {(r["point"], r["variant"]): r for r in metric_runs(store, versus) if r["status"] == "completed"}
+    ys = {(r["point"], r["variant"]): r for r in metric_runs(store, metric) if r["status"] == "completed"}
+    params = {p["point"]: p["params"] for p in store.points()}
+    groups: dict[tuple[str, str], list[tuple[float, float]]] = {}
+    for key, ry in ys.items():
+        rx = xs.get(key)
+        if rx is None:
+            continue
+        both = [r for r in _ordered_rows(set(rx["mae"]) & set(ry["mae"]))]
+        if row is not None and row not in both:
+            raise ValueError(f"--row: {row!r} is not a row of both {versus} and {metric} ({', '.join(both)})")
+        x, y = _score(rx["mae"], both, row), _score(ry["mae"], both, row)
+        if not (math.isfinite(x) and math.isfinite(y)):
+            continue
+        where = ", ".join(f"{k}={params[key[0]].get(k)}" for k in grid_keys if k in params.get(key[0], {}))
+        groups.setdefault((key[1], where), []).append((x, y))
+    if not groups:
+        raise ValueError(f"--versus: no completed run has both {versus} and {metric}")
+    fig, ax = plt.subplots(figsize=(6.4, 4.8))
+    cmap = plt.get_cmap("tab10")
+    wheres = sorted({w for _, w in groups})
+    markers = "os^Dv<>"
+    for (v, w), pts in sorted(groups.items(), key=lambda kv: (variants.index(kv[0][0]), kv[0][1])):
+        c = cmap(variants.index(v) % 10)
+        m = markers[wheres.index(w) % len(markers)]
+        filled = wheres.index(w) == 0
+        ax.scatter(
+            [p[0] for p in pts],
+            [p[1] for p in pts],
+            s=18,
+            marker=m,
+            facecolors=c if filled else "none",
+            edgecolors=c,
+            label=f"{v}" + (f" ({w})" if w else ""),
+            alpha=0.8,
+        )
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    what = row or "geometric mean over rows"
+    ax.set_xlabel(f"{'MAE' if versus == 'mae' else versus} ({what})", fontsize=8)
+    ax.set_ylabel(f"{'MAE' if metric == 'mae' else metric} ({what})", fontsize=8)
+    ax.set_title(f"{meta.get('name', '')}: each run a point", fontsize=9)
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    try:
+        with open(path, "wb" if force else "xb") as fh:
+            fig.savefig(fh, format="png", dpi=120)
+    finally:
+        plt.close(fig)

@@ -29,6 +29,7 @@ runs them again) and returns within a few seconds.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import shutil
 import signal
@@ -65,6 +66,9 @@ class Task:
     #: Folder for the run's MCAP log when logs are kept, else None (a temporary file).
     log_dir: str | None
     sweep_name: str
+    #: Metrics besides the MAE and the peak error (``analysis/metrics.py``: chattering,
+    #: effort, settling, ...), computed from the run's log before it is removed.
+    metrics: tuple[str, ...] = ()
 
 
 def run_task(task: Task) -> dict[str, Any]:
@@ -102,6 +106,7 @@ def _run_task(task: Task) -> dict[str, Any]:
             config_label=f"sweep {task.sweep_name} point {task.point}",
             overwrite=True,
         )
+        extra = _metrics(task.metrics, res, log_path)
     except ConfigError as exc:
         return row | {"status": "failed", "reason": f"config: {exc}"}
     except Exception as exc:  # noqa: BLE001 - the run's own failure is a row, not a crash of the sweep
@@ -109,7 +114,7 @@ def _run_task(task: Task) -> dict[str, Any]:
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
-    return row | {
+    return row | extra | {
         "status": res.status,
         "reason": res.reason,
         "samples": res.samples,
@@ -119,6 +124,26 @@ def _run_task(task: Task) -> dict[str, Any]:
         "mae": res.mae,
         "max_error": res.peak,
     }
+
+
+def _metrics(names: Sequence[str], res: Any, log_path: Path) -> dict[str, Any]:
+    """``{"metrics": {metric: {row: value or None}}}`` of a completed run's log (empty
+    for none asked, or a run that did not complete: it is a loss whatever it measured)."""
+    wanted = [m for m in names if m != "mae"]
+    if not wanted or res.status != "completed":
+        return {}
+    from ffotsmc_cli.analysis.metrics import run_rows
+    from ffotsmc_cli.logs import read_log
+
+    rows = run_rows(read_log(log_path), wanted)
+    return {"metrics": {m: {r: _finite_or_none(v) for r, v in rows.get(m, {}).items()} for m in wanted}}
+
+
+def _finite_or_none(v: Any) -> Any:
+    if v is None:
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else ("inf" if v == math.inf else None)
 
 
 def failed_row(task: Task, reason: str, attempts: int = 1) -> dict[str, Any]:

@@ -140,6 +140,17 @@ class SweepTable(_Strict):
     variants: list[str] | Literal["all"] = "all"
     samples: int | None = Field(None, ge=1, le=MAX_POINTS)
     seed: int = Field(0, ge=0, lt=2**63)
+    #: Metrics besides the MAE and the peak error, computed for every run
+    #: (``compare --metrics`` names: chattering, effort, settling, ...); ``sweep report
+    #: --metric`` reports any of them.
+    metrics: list[str] = Field(default_factory=list)
+
+    @field_validator("metrics")
+    @classmethod
+    def _metrics(cls, v: list[str]) -> list[str]:
+        from ffotsmc_cli.analysis.metrics import expand
+
+        return [m for m in expand(v) if m != "mae"] if v else []
 
     @field_validator("variants", mode="before")
     @classmethod
@@ -189,6 +200,8 @@ class Sweep:
     fixed: list[Override]
     grid: list[GridAxis]
     random: list[RandomAxis]
+    #: Metrics computed per run besides the MAE and the peak error.
+    metrics: list[str] = field(default_factory=list)
 
     @property
     def fingerprint(self) -> str:
@@ -339,6 +352,7 @@ def load_sweep(path: str | Path) -> Sweep:
         fixed=fixed,
         grid=grid,
         random=random,
+        metrics=list(s.metrics),
     )
     if sweep.n_points > MAX_POINTS:
         raise ConfigError(f"{p}: {sweep.n_points} points; at most {MAX_POINTS}")

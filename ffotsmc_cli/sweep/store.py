@@ -53,6 +53,7 @@ CREATE TABLE IF NOT EXISTS runs (
     finished_utc TEXT NOT NULL,
     mae TEXT NOT NULL DEFAULT '{}',
     max_error TEXT NOT NULL DEFAULT '{}',
+    metrics TEXT NOT NULL DEFAULT '{}',
     PRIMARY KEY (point, variant)
 );
 """
@@ -73,6 +74,10 @@ class ResultStore:
         self.db.execute("PRAGMA synchronous=NORMAL")
         self.db.executescript(_SCHEMA)
         self._columns = {r[1] for r in self.db.execute("PRAGMA table_info(runs)")}
+        if "metrics" not in self._columns:  # a results file from before the other metrics
+            with self.db:
+                self.db.execute("ALTER TABLE runs ADD COLUMN metrics TEXT NOT NULL DEFAULT '{}'")
+            self._columns.add("metrics")
 
     def _take_lock(self) -> None:
         """Hold an exclusive ``flock`` on the file while this process writes rows to it:
@@ -188,6 +193,7 @@ class ResultStore:
                 "finished_utc": datetime.now(UTC).isoformat(),
                 "mae": json.dumps({k: _num(v) for k, v in mae.items()}),
                 "max_error": json.dumps({k: _num(v) for k, v in peak.items()}),
+                "metrics": json.dumps(row.get("metrics", {})),
             }
             cols.update({f"mae_{k}": _num(v) for k, v in mae.items() if _ROW.match(k)})
             cols.update({f"max_{k}": _num(v) for k, v in peak.items() if _ROW.match(k)})
@@ -206,7 +212,7 @@ class ResultStore:
     def runs(self) -> list[dict[str, Any]]:
         cur = self.db.execute(
             "SELECT point, variant, seed, status, reason, samples, planned, wall_s, log_path, "
-            "attempts, worker, mae, max_error FROM runs ORDER BY point, variant"
+            "attempts, worker, mae, max_error, metrics FROM runs ORDER BY point, variant"
         )
         keys = [d[0] for d in cur.description]
         out = []
@@ -216,6 +222,7 @@ class ResultStore:
             r["max_error"] = {
                 k: (math.nan if v is None else v) for k, v in json.loads(r["max_error"]).items()
             }
+            r["metrics"] = _metrics(r["metrics"])
             out.append(r)
         return out
 
@@ -251,3 +258,27 @@ def _num(v: Any) -> float | None:
     except (TypeError, ValueError):
         return None
     return f if math.isfinite(f) else None
+
+
+def _metrics(text: str) -> dict[str, dict[str, float | None]]:
+    """The ``metrics`` column: metric -> row -> value; "inf" (never settled) back to inf,
+    anything that is not a number or null (a damaged file) to NaN."""
+    try:
+        doc = json.loads(text or "{}")
+    except ValueError:
+        return {}
+    if not isinstance(doc, dict):
+        return {}
+    out: dict[str, dict[str, float | None]] = {}
+    for m, rows in doc.items():
+        if not isinstance(rows, dict):
+            continue
+        out[str(m)] = {
+            str(r): (math.inf if v == "inf" else None if v is None else float(v) if _is_num(v) else math.nan)
+            for r, v in rows.items()
+        }
+    return out
+
+
+def _is_num(v: object) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
