@@ -33,7 +33,8 @@ def tune(  # noqa: PLR0913 - one option per knob of a tuning
         "ratio",
         "--objective",
         help="'ratio': geometric mean over the rows of MAE / the config's gains' MAE (dimensionless); "
-        "'mean': the mean MAE over the rows (deg and mm added); or one row (joint1, z).",
+        "a weighted ratio of metrics, e.g. 'mae:1,chattering:0.5'; 'mean': the mean MAE over the "
+        "rows (deg and mm added); or one row (joint1, z). See docs/tuning.md.",
     ),
     sweep: str | None = typer.Option(
         None, "--sweep", help="Robust tuning: draw this sweep file's random axes for every trial."
@@ -163,16 +164,16 @@ def _plan(config, variant, variants, sets, space, objective, sweep, draws, robus
         if not params[v]:
             raise ConfigError(f"tune: nothing to tune for {v} (give --space)")
         check_space(params[v], path, fixed, v)
-    row, robust = parse_objective(objective, robust)
+    row, robust, weights = parse_objective(objective, robust)
     rows = [f"joint{i + 1}" for i in range(exp.n_joints)]
     rows += ["x", "y", "z"] if KINEMATICS in cls.capabilities else []
     if row not in OBJECTIVES and row not in rows:
         raise ConfigError(f"--objective: no row {row!r}; expected ratio, mean or one of {', '.join(rows)}")
     if sweep is not None:
         ovs = robust_draws(sweep, draws, list(dict.fromkeys(p.key for ps in params.values() for p in ps)))
-        obj = Objective(row, robust, ovs, sweep)
+        obj = Objective(row, robust, ovs, sweep, weights=weights)
     else:
-        obj = Objective(row)
+        obj = Objective(row, weights=weights)
     return path, exp, names, params, fixed, obj
 
 

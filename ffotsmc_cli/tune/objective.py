@@ -10,6 +10,15 @@
   weighs as much as a row in degrees (the ratio of two MAEs of one row has no
   unit). The reference runs once per draw before the first trial; a config whose
   own gains do not complete is refused for this objective;
+* weighted (``mae:1,chattering:0.5``, or one metric's name): the same ratio for
+  every metric named (``analysis/metrics.py``: the chattering index, effort, ...),
+  each the geometric mean over its rows, combined by the weighted geometric mean
+
+      score = exp( sum_m w_m (1/R_m) sum_r ln(Q_m,r / Q_m,r,config) / sum_m w_m ),
+
+  so a lower error and a quieter torque trade at the weights, in no unit. A row
+  where the config's gains give no positive finite value (a settling time that does
+  not apply) is left out of that metric's mean;
 * ``mean``: the mean over the rows of the MAE table (joints in deg, or mm for a
   prismatic joint, then x, y, z in mm where the plant has them): rows in degrees
   and in millimetres are added as numbers;
@@ -55,36 +64,47 @@ class Objective:
     draws: tuple[tuple[Override, ...], ...] = ((),)
     #: Where the draws came from (for the report), e.g. "sweeps/siso-montecarlo, 8 draws".
     source: str = ""
-    #: ``ratio``: each draw's MAE rows with the config's own gains (``run_study`` fills it).
-    reference: tuple[dict[str, float], ...] | None = None
+    #: ``ratio``: the metrics and their weights (the MAE alone by default).
+    weights: tuple[tuple[str, float], ...] = (("mae", 1.0),)
+    #: ``ratio``: each draw's metric -> row -> value with the config's own gains
+    #: (``run_study`` fills it).
+    reference: tuple[dict[str, dict[str, float]], ...] | None = None
 
     @property
     def is_robust(self) -> bool:
         return len(self.draws) > 1 or bool(self.source)
 
     def describe(self) -> str:
-        rows = {
-            "mean": "mean MAE over rows (deg/mm)",
-            "ratio": "geometric mean over rows of MAE / the config's gains' MAE (1 = the config's gains)",
-        }.get(self.row, f"MAE of {self.row}")
+        ratio = "geometric mean over rows of MAE / the config's gains' MAE (1 = the config's gains)"
+        if self.weights != (("mae", 1.0),):
+            named = ", ".join(f"{m} x{w:g}" for m, w in self.weights)
+            ratio = (
+                f"weighted geometric mean ({named}) of each metric's ratio to the config's gains' (1 = them)"
+            )
+        rows = {"mean": "mean MAE over rows (deg/mm)", "ratio": ratio}.get(self.row, f"MAE of {self.row}")
         if not self.is_robust:
             return rows
         agg = "mean" if self.robust == "mean" else "90th percentile"
         return f"{agg} over {len(self.draws)} draws ({self.source}) of the {rows}"
 
-    def score_row(self, mae: dict[str, float], draw: int = 0) -> float:
-        """One run's score (of draw ``draw``); NaN if a row is missing or not finite."""
+    @property
+    def metrics(self) -> tuple[str, ...]:
+        """The metrics a run must record for this objective besides the MAE and peak."""
+        if self.row != "ratio":
+            return ()
+        return tuple(m for m, _ in self.weights if m not in ("mae", "peak"))
+
+    def score_run(self, run: dict[str, Any], draw: int = 0) -> float:
+        """One run's score from its results row (``sweep.runner.run_task``)."""
         if self.row == "ratio":
-            if self.reference is None:
-                raise RuntimeError("the ratio objective is scored after its reference runs")
-            ref = self.reference[draw]
-            logs = []
-            for r, v0 in ref.items():  # the reference's row order: fixed
-                v = mae.get(r, math.nan)
-                if not (math.isfinite(v) and v > 0 and math.isfinite(v0) and v0 > 0):
-                    return math.nan
-                logs.append(math.log(v / v0))
-            return math.exp(math.fsum(logs) / len(logs)) if logs else math.nan
+            return self._ratio(quantities(run), draw)
+        return self.score_row(run["mae"], draw)
+
+    def score_row(self, mae: dict[str, float], draw: int = 0) -> float:
+        """One run's score from its MAE rows (draw ``draw``); NaN if a row is missing or
+        not finite."""
+        if self.row == "ratio":
+            return self._ratio({"mae": mae}, draw)
         if self.row == "mean":
             vals = list(mae.values())
             return float(np.mean(vals)) if vals and all(math.isfinite(v) for v in vals) else math.nan
@@ -92,6 +112,26 @@ class Objective:
         if v is None:
             raise ConfigError(f"--objective: no row {self.row!r}; this plant's rows are {', '.join(mae)}")
         return float(v)
+
+    def _ratio(self, q: dict[str, dict[str, Any]], draw: int) -> float:
+        if self.reference is None:
+            raise RuntimeError("the ratio objective is scored after its reference runs")
+        ref = self.reference[draw]
+        terms, total = [], 0.0
+        for m, w in self.weights:
+            logs = []
+            for r, v0 in ref.get(m, {}).items():  # the reference's row order: fixed
+                if v0 is None or not (math.isfinite(v0) and v0 > 0):
+                    continue  # does not apply with the config's gains: left out
+                v = q.get(m, {}).get(r)
+                if v is None or not (math.isfinite(v) and v > 0):
+                    return math.nan
+                logs.append(math.log(v / v0))
+            if not logs:
+                return math.nan
+            terms.append(w * (math.fsum(logs) / len(logs)))
+            total += w
+        return math.exp(math.fsum(terms) / total)
 
     def aggregate(self, scores: Sequence[float]) -> float:
         if self.robust == "p90":
@@ -103,7 +143,7 @@ class Objective:
     ) -> list[Task]:
         """The runs of one trial: base + --set + tuned values + each draw's overrides."""
         return [
-            Task(d, variant, _seed(ovs), base, (*fixed, *tuned, *ovs), None, name)
+            Task(d, variant, _seed(ovs), base, (*fixed, *tuned, *ovs), None, name, self.metrics)
             for d, ovs in enumerate(self.draws)
         ]
 
@@ -136,13 +176,45 @@ def robust_draws(sweep_path: str, draws: int, space_keys: Sequence[str]) -> tupl
     return tuple(p.overrides for p in points)
 
 
-def parse_objective(objective: str, robust: str) -> tuple[str, str]:
+def quantities(run: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """metric -> row -> value of a results row: the MAE, the peak error and what the run
+    recorded besides ("inf" for a settling time never reached)."""
+    out: dict[str, dict[str, Any]] = {"mae": run.get("mae", {}), "peak": run.get("max_error", {})}
+    for m, rows in (run.get("metrics") or {}).items():
+        out[m] = {r: (math.inf if v == "inf" else v) for r, v in rows.items()}
+    return out
+
+
+def parse_objective(objective: str, robust: str) -> tuple[str, str, tuple[tuple[str, float], ...]]:
+    """(row or "ratio"/"mean", robust, the ratio's weights) of ``--objective``: ``ratio``,
+    ``mean``, a row name, a metric's name, or ``METRIC:WEIGHT,...``."""
+    from ffotsmc_cli.analysis.metrics import METRICS
+
     row = objective.strip()
     if not row:
         raise ConfigError("--objective: expected 'ratio', 'mean' or a row name (joint1, x, ...)")
     if robust not in ROBUST:
         raise ConfigError(f"--robust: expected mean or p90, got {robust!r}")
-    return row, robust
+    if row in OBJECTIVES:
+        return row, robust, (("mae", 1.0),)
+    if ":" not in row and row not in METRICS:
+        return row, robust, (("mae", 1.0),)  # one row of the MAE table
+    weights: dict[str, float] = {}
+    for part in row.split(","):
+        name, _, w = part.strip().partition(":")
+        name = name.strip()
+        if name not in METRICS:
+            raise ConfigError(f"--objective: {name!r} is no metric; expected {', '.join(METRICS)}")
+        try:
+            weight = float(w) if w.strip() else 1.0
+        except ValueError:
+            raise ConfigError(f"--objective: weight of {name}: expected a number, got {w!r}") from None
+        if not (math.isfinite(weight) and weight > 0):
+            raise ConfigError(f"--objective: weight of {name}: expected a positive number, got {w!r}")
+        if name in weights:
+            raise ConfigError(f"--objective: {name} named twice")
+        weights[name] = weight
+    return "ratio", robust, tuple(weights.items())
 
 
 def rows_score(rows: Sequence[dict[str, Any]], objective: Objective) -> tuple[float | None, str]:
@@ -151,7 +223,7 @@ def rows_score(rows: Sequence[dict[str, Any]], objective: Objective) -> tuple[fl
     for d, r in enumerate(rows):
         if r.get("status") != "completed":
             return None, f"draw {d}: {r.get('status')}: {r.get('reason', '')}".rstrip(": ")
-        s = objective.score_row(r["mae"], d)
+        s = objective.score_run(r, d)
         if not math.isfinite(s):
             return None, f"draw {d}: MAE not finite"
         scores.append(s)

@@ -47,7 +47,7 @@ from ffotsmc_cli.config.overrides import Override
 from ffotsmc_cli.config.types import ConfigError
 from ffotsmc_cli.run.setup import StopFlag
 from ffotsmc_cli.sweep.runner import LocalPool, Task, run_dask, run_task
-from ffotsmc_cli.tune.objective import Objective, rows_score
+from ffotsmc_cli.tune.objective import Objective, quantities, rows_score
 from ffotsmc_cli.tune.space import Param
 
 #: Seconds between heartbeats of the trials in flight, and after which a silent trial is stale.
@@ -81,7 +81,8 @@ class TuneSpec:
             "variant": self.variant,
             "space": [p.__dict__ for p in self.params],
             "fixed": [str(o) for o in self.fixed],
-            "objective": [self.objective.row, self.objective.robust],
+            "objective": [self.objective.row, self.objective.robust]
+            + ([[list(w) for w in self.objective.weights]] if self.objective.row == "ratio" else []),
             "draws": [[str(o) for o in d] for d in self.objective.draws],
             "seed": self.seed,
             "pruner": self.pruner,
@@ -350,7 +351,7 @@ def _with_reference(
                 f"--objective ratio: {spec.variant} with the config's own gains did not complete "
                 f"draw {d} ({why}); the ratio needs them, use --objective mean"
             )
-        ref.append(dict(row["mae"]))
+        ref.append(quantities(row))
     return dataclasses.replace(obj, reference=tuple(ref))
 
 
@@ -440,7 +441,7 @@ class _Tuner:
             trial.set_user_attr("mae", rows[0]["mae"])  # draw 0 (the plain objective: the run)
         trial.set_user_attr("wall_s", sum(float(r.get("wall_s") or 0.0) for r in rows))
         if len(rows) > 1:
-            scores = [objective.score_row(r["mae"], d) for d, r in enumerate(rows) if r.get("mae")]
+            scores = [objective.score_run(r, d) for d, r in enumerate(rows) if r.get("mae")]
             trial.set_user_attr("scores", scores)
         if value is not None and not math.isfinite(value):
             state, value = type(state).FAIL, None
@@ -457,5 +458,5 @@ class _Tuner:
 
 def score_mean(rows: Sequence[dict[str, Any]], objective: Objective) -> float:
     """The running value the pruner sees: the mean of the draws' scores so far."""
-    vals = [objective.score_row(r["mae"], d) for d, r in enumerate(rows)]
+    vals = [objective.score_run(r, d) for d, r in enumerate(rows)]
     return float(sum(vals) / len(vals))
