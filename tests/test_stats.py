@@ -187,3 +187,20 @@ def test_grid_shares_are_labelled_as_shares_of_designed_cells(tmp_path):
     assert "share of designed cells" in text and "designed, not sampled" in text
     assert json.loads(render_report(rep, "json"))["share_kind"] == "share of designed cells"
     store.close()
+
+
+def test_spearman_against_scipy_and_the_bonett_wright_interval_by_hand():
+    import scipy.stats
+
+    from ffotsmc_cli.sweep.report import spearman
+
+    xs = [0.3, 1.2, 0.7, 2.5, 1.9, 0.1, 3.3, 2.2]
+    ys = [1.0, 2.0, 2.0, 5.0, 3.0, 0.5, 4.0, 6.0]  # a tie in ys
+    n, rho, lo, hi = spearman(xs, ys)
+    assert n == 8 and rho == pytest.approx(scipy.stats.spearmanr(xs, ys).statistic, rel=1e-14)
+    se = math.sqrt((1 + rho**2 / 2) / (n - 3))
+    assert (lo, hi) == pytest.approx(
+        (math.tanh(math.atanh(rho) - 1.959964 * se), math.tanh(math.atanh(rho) + 1.959964 * se))
+    )
+    assert math.isnan(spearman([1.0, 2.0, 3.0], [1.0, 2.0, 3.0])[1])  # below four points
+    assert spearman([1.0, 2.0, 3.0, 4.0], [4.0, 3.0, 2.0, 1.0])[1:] == (-1.0, -1.0, -1.0)

@@ -27,6 +27,13 @@ Any metric a sweep recorded (``[sweep] metrics``: chattering, effort, settling,
 statistics; a run whose value is missing or not finite (a settling time never
 reached) counts on that row as a run that did not complete.
 
+On a sweep with random numeric axes, each variant also gets the Spearman rank
+correlation of its per-run quantity (the geometric mean over the rows: unit-free)
+with each drawn value, over its completed runs, with the 95 % interval of
+Bonett and Wright (2000, Psychometrika 65(1)): tanh(atanh(rho) -+ 1.96
+sqrt((1 + rho^2 / 2) / (n - 3))). It says which drawn value the quantity follows
+(the reaching law's gains against chattering, for example), not why.
+
 A 2-D grid also gets a map of the winner and of the FFOTSMCSPO / TSMCSPO ratio
 (``--plot``); other sweeps get the per-variant distributions.
 """
@@ -97,6 +104,8 @@ class Report:
     machines: list[tuple[str, dict[str, Any]]] = field(default_factory=list)
     #: The quantity reported: "mae" or another metric of ``analysis/metrics.py``.
     metric: str = "mae"
+    #: variant -> drawn value -> (n, Spearman rho, low, high): random numeric axes only
+    correlations: dict[str, dict[str, tuple[int, float, float, float]]] = field(default_factory=dict)
 
     @property
     def quantity(self) -> str:
@@ -269,7 +278,70 @@ def build_report(store: ResultStore, metric: str = "mae") -> Report:
         share_label="share of designed cells" if _is_grid(meta) else "share of points",
         machines=_machines(meta),
         metric=metric,
+        correlations=_correlations(store, meta, runs, variants, rows),
     )
+
+
+def _ranks(xs: list[float]) -> list[float]:
+    """Ranks 1..n, ties given their mean rank."""
+    order = sorted(range(len(xs)), key=lambda i: xs[i])
+    out = [0.0] * len(xs)
+    i = 0
+    while i < len(order):
+        j = i
+        while j + 1 < len(order) and xs[order[j + 1]] == xs[order[i]]:
+            j += 1
+        for k in range(i, j + 1):
+            out[order[k]] = (i + j) / 2 + 1
+        i = j + 1
+    return out
+
+
+def spearman(xs: list[float], ys: list[float]) -> tuple[int, float, float, float]:
+    """(n, rho, low, high): Spearman's rank correlation (Pearson's on the ranks, in plain
+    sums) with the Bonett-Wright 95 % interval (module docstring); NaN below n = 4 or
+    for a constant series."""
+    n = len(xs)
+    if n < 4:
+        return n, math.nan, math.nan, math.nan
+    rx, ry = _ranks(xs), _ranks(ys)
+    mx, my = math.fsum(rx) / n, math.fsum(ry) / n
+    sxy = math.fsum((a - mx) * (b - my) for a, b in zip(rx, ry, strict=True))
+    sxx = math.fsum((a - mx) ** 2 for a in rx)
+    syy = math.fsum((b - my) ** 2 for b in ry)
+    if sxx == 0 or syy == 0:
+        return n, math.nan, math.nan, math.nan
+    rho = sxy / math.sqrt(sxx * syy)
+    if abs(rho) >= 1.0:
+        return n, rho, rho, rho
+    z, se = math.atanh(rho), math.sqrt((1 + rho * rho / 2) / (n - 3))
+    q = 1.959963984540054  # the normal's 97.5 % quantile
+    return n, rho, math.tanh(z - q * se), math.tanh(z + q * se)
+
+
+def _correlations(
+    store: ResultStore, meta: dict[str, str], runs: list[dict], variants: list[str], rows: list[str]
+) -> dict[str, dict[str, tuple[int, float, float, float]]]:
+    random_axes = json.loads(meta.get("random_axes", "[]"))
+    if not random_axes:
+        return {}
+    params = {p["point"]: p["params"] for p in store.points()}
+    labels = [k for k in dict.fromkeys(k for ps in params.values() for k in ps)]
+    labels = [
+        k
+        for k in labels
+        if any(k in ks or k == ",".join(ks) for ks in random_axes)
+        and all(
+            isinstance(ps.get(k), (int, float)) and not isinstance(ps.get(k), bool) for ps in params.values()
+        )
+    ]
+    out: dict[str, dict[str, tuple[int, float, float, float]]] = {}
+    for v in variants:
+        done = [r for r in runs if r["variant"] == v and r["status"] == "completed"]
+        scored = [(params[r["point"]], _score(r["mae"], rows, None)) for r in done]
+        scored = [(p, s) for p, s in scored if math.isfinite(s)]
+        out[v] = {k: spearman([float(p[k]) for p, _ in scored], [s for _, s in scored]) for k in labels}
+    return out
 
 
 def _machines(meta: dict[str, str]) -> list[tuple[str, dict[str, Any]]]:
@@ -404,8 +476,26 @@ def render_report(rep: Report, fmt: str) -> str:
             both = f"{_g(ratio)} [{_g(lo)}, {_g(hi)}] ({n_both})"
             body.append([a, b, r, str(n), _share_ci(k, counted, wlo, whi), both])
     table(["A", "B", "row", "n", "A wins", "ratio A/B"], body)
+    if any(rep.correlations.values()):
+        heading(
+            f"Spearman rank correlation of the run's {rep.quantity} (geometric mean over rows) with each "
+            "drawn value [95 % Bonett-Wright interval], over each variant's completed runs (n)"
+        )
+        keys = list(next(c for c in rep.correlations.values() if c))
+        table(
+            ["variant", *keys],
+            [
+                [v, *(_rho(*rep.correlations[v][k]) if k in rep.correlations[v] else "-" for k in keys)]
+                for v in rep.variants
+                if rep.correlations.get(v)
+            ],
+        )
     out.extend(f"note: {n}" for n in rep.notes)
     return "\n".join(out).rstrip() + "\n"
+
+
+def _rho(n: int, rho: float, lo: float, hi: float) -> str:
+    return "-" if not math.isfinite(rho) else f"{rho:+.2f} [{lo:+.2f}, {hi:+.2f}] ({n})"
 
 
 def _as_json(rep: Report) -> dict[str, Any]:
@@ -417,6 +507,10 @@ def _as_json(rep: Report) -> dict[str, Any]:
         "points": rep.n_points,
         "variants": rep.variants,
         "metric": rep.metric,
+        "spearman": {
+            v: {k: {"n": n, "rho": num(r), "ci95": [num(lo), num(hi)]} for k, (n, r, lo, hi) in c.items()}
+            for v, c in rep.correlations.items()
+        },
         "units": rep.units,
         "counts": rep.counts,
         "median_mae": {
