@@ -330,7 +330,7 @@ def _correlations(
     labels = [
         k
         for k in labels
-        if any(k in ks or k == ",".join(ks) for ks in random_axes)
+        if any(k.split(" (")[0] in ks or k.split(" (")[0] == ",".join(ks) for ks in random_axes)
         and all(
             isinstance(ps.get(k), (int, float)) and not isinstance(ps.get(k), bool) for ps in params.values()
         )
