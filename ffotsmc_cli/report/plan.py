@@ -6,7 +6,7 @@ command that ran, and it can be pasted to make that result again:
 
 * section 4.1 / Fig. 3: ``compare siso/paper-fig3 --variants all,PID,ADRC`` with ``--plot``;
 * Table 2 on the PyBullet and on the MuJoCo iiwa: ``compare`` of the assembly task
-  (with ``--repeats`` where this version's ``compare`` has it: 5, or 2 with ``--quick``),
+  (with ``--repeats`` where this version's ``compare`` has it: 20, or 2 with ``--quick``),
   then the Fig. 6-style error plot of its five sliding-mode logs (``compare LOGS --plot``);
 * the three shipped sweeps: ``sweep`` then ``sweep report --format markdown --plot``;
 * the tuned comparison: ``tune --variants all,PID,ADRC`` on the SISO case (30 trials)
@@ -94,27 +94,30 @@ def _quick_sweep(name: str, changes: dict[str, Any], set_keys: dict[str, Any], a
     return header + tomli_w.dumps(doc)
 
 
-def _readme_command(config: str) -> str:
-    """The command of a comparison's table as the README's marker writes it."""
-    return f"ffotsmc compare configs/{config}.toml --variants {ALL} --format markdown"
+def _readme_command(config: str, repeats: int | None = None) -> str:
+    """The command of a comparison's table as a README marker writes it."""
+    more = f" --repeats {repeats}" if repeats else ""
+    return f"ffotsmc compare configs/{config}.toml --variants {ALL}{more} --format markdown"
 
 
 def _fig6(log_folder: str, figure: str) -> Callable[[Path], list[str] | str]:
     """``compare LOGS --plot`` of the five sliding-mode logs the comparison before wrote."""
 
     def argv(folder: Path) -> list[str] | str:
-        found = sorted((folder / log_folder).glob("*/FFOTSMCSPO.mcap"))
+        # <compare folder>/FFOTSMCSPO.mcap, or <compare folder>/repeat-NNN/... with --repeats:
+        # the first repeat's logs (its start is the config's own).
+        found = sorted((folder / log_folder).rglob("FFOTSMCSPO.mcap"))
         if not found:
             return f"no logs of the comparison in {log_folder}/"
-        run = found[-1].parent
+        run = found[0].parent
         logs = [run / f"{v}.mcap" for v in SLIDING_MODE if (run / f"{v}.mcap").exists()]
         return ["compare", *(str(p.relative_to(folder)) for p in logs), "--plot", figure]
 
     return argv
 
 
-#: Repeats per cell of Table 2 where ``compare`` has ``--repeats`` (full, quick).
-REPEATS = (5, 2)
+#: Repeats per cell of Table 2 where ``compare`` has ``--repeats`` (full: the README's; quick).
+REPEATS = (20, 2)
 
 
 def evaluation(quick: bool, jobs: int, repeats: bool = False) -> list[SectionPlan]:
@@ -160,8 +163,9 @@ def evaluation(quick: bool, jobs: int, repeats: bool = False) -> list[SectionPla
 
     # --- section 4.2, Table 2, on both engines -------------------------------------------------
     short = ["--set", "run.duration_s=4"] if quick else []
-    if repeats:
-        short += ["--repeats", str(REPEATS[1] if quick else REPEATS[0])]
+    n_repeats = (REPEATS[1] if quick else REPEATS[0]) if repeats else None
+    if n_repeats:
+        short += ["--repeats", str(n_repeats)]
     for key, config, engine in (
         ("table2-pybullet", "sim-iiwa/assembly", "PyBullet"),
         ("table2-mujoco", "sim-iiwa-mujoco/assembly", "MuJoCo"),
@@ -188,7 +192,7 @@ def evaluation(quick: bool, jobs: int, repeats: bool = False) -> list[SectionPla
                         ],
                         out=f"{TABLES}/{key}.md",
                         files=[f"{TABLES}/{key}.md", f"{LOGS}/{key}/"],
-                        readme="" if short else _readme_command(config),
+                        readme="" if quick else _readme_command(config, n_repeats),
                     ),
                     StepPlan(
                         _fig6(f"{LOGS}/{key}", f"{FIGURES}/{key}-fig6.png"),
