@@ -161,6 +161,40 @@ def evaluation(quick: bool, jobs: int, repeats: bool = False) -> list[SectionPla
         )
     )
 
+    if repeats:  # the SISO case is cheap: its 20 repeats as the README's, --quick or not
+        secs.append(
+            SectionPlan(
+                "siso-fig3-repeats",
+                f"SISO simulation with {REPEATS[0]} paired repeats",
+                [
+                    StepPlan(
+                        [
+                            "compare",
+                            "siso/paper-fig3",
+                            "--variants",
+                            ALL,
+                            "--repeats",
+                            str(REPEATS[0]),
+                            "--format",
+                            "markdown",
+                            "--out",
+                            f"{TABLES}/siso-fig3-repeats.md",
+                            "--log-dir",
+                            f"{LOGS}/siso-fig3-repeats",
+                            *j,
+                        ],
+                        out=f"{TABLES}/siso-fig3-repeats.md",
+                        files=[f"{TABLES}/siso-fig3-repeats.md", f"{LOGS}/siso-fig3-repeats/"],
+                        readme=_readme_command("siso/paper-fig3", REPEATS[0]),
+                    )
+                ],
+                quick="nothing shortened: 20 repeats of the full 5 s" if quick else "",
+                configs=[str(_builtin("siso/paper-fig3"))],
+                about="Each repeat starts within one encoder count of the config's start, the same draw "
+                "for every variant; per cell the median and its 95 % interval (docs/reproducibility.md).",
+            )
+        )
+
     # --- section 4.2, Table 2, on both engines -------------------------------------------------
     short = ["--set", "run.duration_s=4"] if quick else []
     n_repeats = (REPEATS[1] if quick else REPEATS[0]) if repeats else None
@@ -199,7 +233,12 @@ def evaluation(quick: bool, jobs: int, repeats: bool = False) -> list[SectionPla
                         figures=[f"{FIGURES}/{key}-fig6.png"],
                     ),
                 ],
-                quick="run.duration_s = 4 (2,000 samples) instead of the task's 37.5 s" if quick else "",
+                quick=(
+                    "run.duration_s = 4 (2,000 samples) instead of the task's 37.5 s"
+                    + (f", {n_repeats} repeats instead of {REPEATS[0]}" if n_repeats else "")
+                    if quick
+                    else ""
+                ),
                 configs=[str(_builtin(config))],
                 about="The assembly task at 2 ms; joints in degrees, the end effector in mm. The paper's "
                 "Table 2 is from its own robot: compare the ranking, not the magnitudes.",
