@@ -100,5 +100,7 @@ def test_shipped_file_loads_validates_and_runs(path, tmp_path):
     assert res.status == "completed" and res.samples == STEPS, (res.status, res.reason)
     log = read_log(res.log_path)
     assert np.all(np.isfinite(log.data["x"])) and np.all(np.isfinite(log.data["tau"]))
-    # Stable at the start: the tracking error stays below a degree (or a mm).
-    assert np.max(np.abs(log.data["e"])) < math.radians(1.0), np.max(np.abs(log.data["e"]), axis=0)
+    # Stable at the start: the tracking error stays below a degree (or a mm), or below the
+    # initial error of a config that starts off its reference on purpose (a convergence study).
+    bound = max(math.radians(1.0), 1.0001 * float(np.max(np.abs(log.data["e"][0]))))
+    assert np.max(np.abs(log.data["e"])) < bound, np.max(np.abs(log.data["e"]), axis=0)

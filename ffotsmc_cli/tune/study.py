@@ -313,8 +313,8 @@ def run_study(
         local = LocalPool(jobs, spec.trials) if jobs > 1 and not scheduler else None
         with StopFlag() as stop, _Heartbeat(study._storage) as beat, local or contextlib.nullcontext():  # noqa: SLF001
             if spec.objective.row == "ratio" and spec.objective.reference is None:
-                spec.objective = _with_reference(spec, local, scheduler, stop)
-                if stop.requested:
+                spec.objective, outcome.lost = _with_reference(spec, local, scheduler, stop)
+                if stop.requested or outcome.lost is not None:
                     outcome.stopped_by = stop.signum
                     return outcome
             tuner = _Tuner(spec, study, jobs, scheduler, stop, beat, outcome, on_trial, local)
@@ -328,9 +328,10 @@ def run_study(
 
 def _with_reference(
     spec: TuneSpec, pool: LocalPool | None, scheduler: str | None, stop: StopFlag
-) -> Objective:
+) -> tuple[Objective, str | None]:
     """The ratio objective with its reference: the config's own gains on every draw
-    (``tune/objective.py``); ConfigError when one of those runs does not complete."""
+    (``tune/objective.py``), and why the cluster was lost (None); ConfigError when one
+    of those runs does not complete."""
     obj = spec.objective
     tasks = [
         dataclasses.replace(t, point=d)
@@ -339,20 +340,20 @@ def _with_reference(
         )
     ]
     done, lost = _execute(tasks, pool, scheduler, stop)
-    if stop.requested:
-        return obj
+    if stop.requested or lost is not None:  # no result: the study is left as it was
+        return obj, lost
     got = {r["point"]: r for r in done}
     ref = []
     for d in range(len(tasks)):
         row = got.get(d)
         if row is None or row.get("status") != "completed" or not row.get("mae"):
-            why = lost or ("not run" if row is None else f"{row.get('status')}: {row.get('reason', '')}")
+            why = "not run" if row is None else f"{row.get('status')}: {row.get('reason', '')}"
             raise ConfigError(
                 f"--objective ratio: {spec.variant} with the config's own gains did not complete "
                 f"draw {d} ({why}); the ratio needs them, use --objective mean"
             )
         ref.append(quantities(row))
-    return dataclasses.replace(obj, reference=tuple(ref))
+    return dataclasses.replace(obj, reference=tuple(ref)), None
 
 
 @dataclass
