@@ -1,11 +1,14 @@
-"""Config models of the simulated 7-DOF arm: the keys both engines share
+"""Config models of the simulated arm: the keys both engines share
 (:class:`UrdfArmConfig`, with ``[plant.actuator]``) and ``[plant] type = "pybullet"``;
 ``config/mujoco.py`` adds ``type = "mujoco"`` on the same base.
 
-Where the actuator defaults come from is written down in ``docs/sim-iiwa.md``;
-the short reason stands beside each default below. Per-joint lists of the plant
-are length-checked here (config.py checks only the controller, observer and
-trajectory sections); a single number broadcasts to every joint.
+The robot is any URDF (or, on MuJoCo, an MJCF model) with any number of joints:
+the joints named in ``joint_names`` are actuated, every other movable joint is
+locked (``robot_model.py``). Actuator defaults are keyed by robot model
+(``config/robots.py``, with their sources; ``docs/sim-iiwa.md`` for the iiwa); a
+robot without defaults gets them from its torque limits by one stated rule. Per-joint
+lists of the plant are length-checked here (config.py checks only the controller,
+observer and trajectory sections); a single number broadcasts to every joint.
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BeforeValidator, Field, ValidationInfo, field_validator, model_validator
+from pydantic import BeforeValidator, Field, PrivateAttr, ValidationInfo, field_validator, model_validator
 
 from ffotsmc_cli.config.types import (
     FloatList,
@@ -24,11 +27,13 @@ from ffotsmc_cli.config.types import (
     check_len,
     resolve_path,
 )
+from ffotsmc_cli.config.robots import ENCODER_COUNTS, ROBOTS, known_robot, rule_defaults
+from ffotsmc_cli.robot_model import JointInfo, ModelError, is_mjcf, read_joints
 
 #: The default robot: KUKA LBR iiwa 14 R820 as shipped with pybullet_data.
 DEFAULT_URDF = "pybullet_data:kuka_iiwa/model.urdf"
-IIWA_JOINTS = [f"lbr_iiwa_joint_{j}" for j in range(1, 8)]
-IIWA_EE_LINK = "lbr_iiwa_link_7"
+IIWA_JOINTS = list(ROBOTS["kuka_iiwa/model.urdf"].joint_names or [])
+IIWA_EE_LINK = ROBOTS["kuka_iiwa/model.urdf"].end_effector_link
 #: Prefix naming a file inside the pybullet_data package.
 PYBULLET_DATA = "pybullet_data:"
 
@@ -52,38 +57,37 @@ def resolve_urdf(value: str, info: ValidationInfo | None = None) -> str:
     else:
         path = str(Path(value).expanduser().resolve())
     if not Path(path).is_file():
-        raise ValueError(f"URDF file not found: {path}")
+        raise ValueError(f"{'MJCF' if is_mjcf(path) else 'URDF'} file not found: {path}")
     return path
 
 
 class ActuatorConfig(_Model):
     """[plant.actuator]: the drive of each joint (motor + gear + encoder), per joint.
 
-    Defaults are for the default robot (iiwa 14); see docs/sim-iiwa.md for sources.
+    A key left out takes the robot model's default (``config/robots.py``: the iiwa's
+    from docs/sim-iiwa.md, the Panda's and xArm6's torque limits from their data),
+    or, for a robot without defaults, the rule from its torque limits there. The
+    defaults are filled in when the ``[plant]`` table is validated.
     """
 
     #: Reflected rotor inertia N^2 J_rotor (kg m^2), added to the diagonal of the
     #: mass matrix. PyBullet has no armature; its plant adds it exactly through
     #: the mass matrix each step (plants/pybullet.py); MuJoCo's is
-    #: ``dof_armature`` (plants/mujoco.py). Estimate: the
+    #: ``dof_armature`` (plants/mujoco.py). The iiwa's estimate: the
     #: paper's wrist Mo (0.057-0.064, Section 2.1) is almost pure rotor inertia,
     #: and larger motors on the proximal joints scale it up.
-    rotor_inertia: NonNegativeList = Field(default_factory=lambda: [0.2, 0.2, 0.1, 0.1, 0.06, 0.06, 0.06])
-    #: Viscous friction (N m s / rad), what Co of eq. (2) stands for. Default: the
+    rotor_inertia: NonNegativeList | None = None
+    #: Viscous friction (N m s / rad), what Co of eq. (2) stands for. The iiwa's: the
     #: paper's identified Co of its 7-axis arm (Section 2.1).
-    viscous: NonNegativeList = Field(
-        default_factory=lambda: [2.47, 10.359, 0.849, 2.210, 0.555, 0.560, 0.560]
-    )
+    viscous: NonNegativeList | None = None
     #: Coulomb friction (N m): about 1.5 % of the torque limit, the usual order
     #: for harmonic-drive joints.
-    coulomb: NonNegativeList = Field(default_factory=lambda: [5.0, 5.0, 2.5, 2.5, 1.5, 0.6, 0.6])
-    #: Peak joint torque (N m): KUKA LBR iiwa 14 R820 data sheet.
-    torque_limit: PositiveList = Field(
-        default_factory=lambda: [320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0]
-    )
+    coulomb: NonNegativeList | None = None
+    #: Peak joint torque (N m): the robot's data sheet, else the model's effort limit.
+    torque_limit: PositiveList | None = None
     #: Encoder counts per joint revolution; 0 = ideal (no quantisation). 2^19: a
     #: 19-bit absolute encoder on the joint, 1.2e-5 rad = 0.0007 deg per count.
-    encoder_counts_per_rev: NonNegativeIntList = Field(default_factory=lambda: [2**19])
+    encoder_counts_per_rev: NonNegativeIntList = Field(default_factory=lambda: [ENCODER_COUNTS])
     #: Measurement delay in whole samples: the controller at tick k sees the
     #: encoder reading of tick k - delay. 0: the loop already samples, computes
     #: and holds the torque for one period, which is the paper's 2 ms cycle
@@ -102,19 +106,60 @@ class ActuatorConfig(_Model):
         for name, value in self:
             _check_len(f"{prefix}.{name}", value, n)
 
+    def fill_defaults(self, model: str, joints: list[JointInfo], names: list[str]) -> None:
+        """Each key left out (None) from the robot's defaults or the rule (class docstring)."""
+        missing = [k for k in ("rotor_inertia", "viscous", "coulomb", "torque_limit") if getattr(self, k) is None]
+        if not missing:
+            return
+        robot = known_robot(model)
+        if robot is not None:
+            values = robot.actuator
+        else:
+            limit = self.torque_limit
+            if limit is None:
+                by_name = {j.name: j for j in joints}
+                none = [nm for nm in names if by_name[nm].effort is None]
+                if none:
+                    raise ValueError(
+                        f"plant.actuator.torque_limit: required for this robot: its model gives no "
+                        f"effort limit for joint {none[0]} (the other actuator defaults follow from it, "
+                        "docs/config.md)"
+                    )
+                limit = [float(by_name[nm].effort) for nm in names]  # type: ignore[arg-type]
+            elif len(limit) == 1:
+                limit = limit * len(names)
+            values = rule_defaults(list(limit))
+        for k in missing:
+            # (The model is frozen once validated; this is its validation.)
+            object.__setattr__(self, k, list(values[k]))
+
 
 class UrdfArmConfig(_Model):
-    """The keys every simulated URDF arm shares (``pybullet``, ``mujoco``): the robot,
-    its start, gravity, physics sub-steps and the actuator model. Each engine's
-    table adds ``type`` and its own settings."""
+    """The keys every simulated arm shares (``pybullet``, ``mujoco``): the robot, its
+    joints (actuated and locked), its start, gravity, physics sub-steps and the
+    actuator model. Each engine's table adds ``type`` and its own settings."""
 
     #: URDF file, relative to this config, or ``pybullet_data:<path>``.
     urdf: str = Field(DEFAULT_URDF, validate_default=True)
-    #: The actuated joints, in controller order. Default: the iiwa's seven joints
-    #: for the default URDF; for another URDF, all its revolute joints in file order.
+    #: The robot's model file in place of ``urdf``: a URDF (``.urdf``) or, on MuJoCo,
+    #: an MJCF model (``.xml``); the same path forms. Give one of the two.
+    model: str | None = None
+    #: Folders searched for ``package://NAME/...`` mesh URIs before the model's own
+    #: folder and those above it (``robot_model.py``), relative to this config.
+    package_path: list[str] = Field(default_factory=list)
+    #: The actuated joints, in controller order. Default: the robot model's
+    #: (config/robots.py), else every revolute joint not in ``locked_joints``,
+    #: in file order.
     joint_names: list[str] | None = None
+    #: Joints held at a position (rad or m), name -> position; they are fixed
+    #: joints at that position on either engine.
+    locked_joints: dict[str, float] = Field(default_factory=dict)
+    #: Lock every movable joint that is neither in ``joint_names`` nor in
+    #: ``locked_joints`` at its home position (0, or an MJCF joint's ``ref``,
+    #: moved into its limits). False: such a joint is an error.
+    lock_unnamed: bool = True
     #: Link whose frame origin (plus end_effector_offset_m) is the end effector.
-    #: Default: the iiwa's link 7, or the child link of the last actuated joint.
+    #: Default: the robot model's, or the child link of the last actuated joint.
     end_effector_link: str | None = None
     #: Tool point in the end-effector link frame (m).
     end_effector_offset_m: list[float] = Field(default_factory=lambda: [0.0, 0.0, 0.0])
@@ -137,10 +182,22 @@ class UrdfArmConfig(_Model):
     payload_kg: float = Field(0.0, ge=0, le=1000)
     link_mass_scale: float = Field(1.0, gt=0, le=100)
 
-    @field_validator("urdf")
+    _names: list[str] = PrivateAttr(default_factory=list)
+    _locked: dict[str, float] = PrivateAttr(default_factory=dict)
+
+    @field_validator("urdf", "model")
     @classmethod
-    def _urdf(cls, v: str, info: ValidationInfo) -> str:
-        return resolve_urdf(v, info)
+    def _urdf(cls, v: str | None, info: ValidationInfo) -> str | None:
+        return None if v is None else resolve_urdf(v, info)
+
+    @field_validator("package_path")
+    @classmethod
+    def _packages(cls, v: list[str], info: ValidationInfo) -> list[str]:
+        out = [resolve_path(d, info) for d in v]
+        for d in out:
+            if not Path(d).is_dir():
+                raise ValueError(f"no folder {d}")
+        return out
 
     @field_validator("joint_names")
     @classmethod
@@ -154,16 +211,92 @@ class UrdfArmConfig(_Model):
         return v
 
     @property
+    def model_path(self) -> str:
+        """The robot's model file: ``model`` if given, else ``urdf``."""
+        return self.model or self.urdf
+
+    @property
     def is_default_robot(self) -> bool:
-        return Path(self.urdf).as_posix().endswith("pybullet_data/kuka_iiwa/model.urdf")
+        return Path(self.model_path).as_posix().endswith("pybullet_data/kuka_iiwa/model.urdf")
 
     @property
     def n_joints(self) -> int:
-        """From joint_names if given, else 7 (the default robot and the paper's arm)."""
-        return len(self.joint_names) if self.joint_names else 7
+        """The number of actuated joints (``actuated_joints``)."""
+        return len(self._names)
+
+    @property
+    def actuated_joints(self) -> list[str]:
+        """The actuated joints' names, in controller order."""
+        return list(self._names)
+
+    @property
+    def locked_positions(self) -> dict[str, float]:
+        """Every locked joint and its position (the given ones and the unnamed ones)."""
+        return dict(self._locked)
+
+    def _choose(self) -> None:
+        """The actuated and locked joints from the model file (one ValueError line each)."""
+        key = "plant.model" if self.model else "plant.urdf"
+        try:
+            joints = read_joints(self.model_path)
+        except ModelError as exc:
+            raise ValueError(f"{key}: {exc}") from None
+        by_name = {j.name: j for j in joints}
+        robot = known_robot(self.model_path)
+        locked_given = self.locked_joints
+        for nm, q in locked_given.items():
+            j = by_name.get(nm)
+            if j is None or not j.movable:
+                what = "no joint" if j is None else "a fixed joint, nothing to lock:"
+                raise ValueError(f"plant.locked_joints: {what} {nm!r} in {self.model_path}")
+            if not j.lower <= q <= j.upper:
+                raise ValueError(
+                    f"plant.locked_joints.{nm}: {q:.6g} is outside its limits [{j.lower:.6g}, {j.upper:.6g}]"
+                )
+        if self.joint_names is not None:
+            names = list(self.joint_names)
+        elif robot is not None and robot.joint_names and not set(robot.joint_names) & set(locked_given):
+            names = list(robot.joint_names)
+        else:
+            names = [j.name for j in joints if j.kind == "revolute" and j.name not in locked_given]
+            if not names:
+                raise ValueError(f"plant.joint_names: {self.model_path} has no revolute joint to actuate")
+        for nm in names:
+            j = by_name.get(nm)
+            if j is None:
+                raise ValueError(
+                    f"plant.joint_names: no joint {nm!r} in {self.model_path}; it has "
+                    f"{', '.join(j.name for j in joints if j.movable)}"
+                )
+            if j.kind != "revolute":
+                raise ValueError(f"plant.joint_names: joint {nm!r} is {j.kind}, not revolute")
+            if nm in locked_given:
+                raise ValueError(f"plant.joint_names: joint {nm!r} is also in plant.locked_joints")
+        order = [j.name for j in joints]
+        if [order.index(nm) for nm in names] != sorted(order.index(nm) for nm in names):
+            raise ValueError("plant.joint_names: list the joints in the model file's order")
+        rest = [j for j in joints if j.movable and j.name not in names and j.name not in locked_given]
+        if rest and not self.lock_unnamed:
+            raise ValueError(
+                "plant.joint_names: the model has movable joints that are neither actuated nor locked: "
+                f"{', '.join(j.name for j in rest)} (name them, lock them in plant.locked_joints, "
+                "or leave plant.lock_unnamed true)"
+            )
+        locked = dict(locked_given)
+        for j in rest:
+            locked[j.name] = j.clip(j.home)
+        self._names = names
+        self._locked = locked
+        self.actuator.check_lengths(len(names))
+        self.actuator.fill_defaults(self.model_path, joints, names)
 
     @model_validator(mode="after")
     def _lengths(self) -> UrdfArmConfig:
+        if "model" in self.model_fields_set and "urdf" in self.model_fields_set:
+            raise ValueError(
+                "plant.model, plant.urdf: give one of them (plant.model takes a URDF or an MJCF .xml)"
+            )
+        self._choose()
         n = self.n_joints
         if len(self.end_effector_offset_m) != 3:
             raise ValueError(
@@ -185,3 +318,12 @@ class PyBulletPlantConfig(UrdfArmConfig):
     mass_matrix_period: int = Field(10, ge=1, le=1000)
     #: Open the PyBullet GUI (needs a display); ``ffotsmc run --gui`` sets it.
     gui: bool = False
+
+    @model_validator(mode="after")
+    def _urdf_only(self) -> PyBulletPlantConfig:
+        if is_mjcf(self.model_path):
+            raise ValueError(
+                f"plant.model: PyBullet loads URDF files only; run the MJCF model {self.model_path} "
+                'with type = "mujoco"'
+            )
+        return self

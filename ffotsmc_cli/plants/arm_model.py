@@ -219,19 +219,20 @@ def per_joint_array(value: ArrayLike, n: int, name: str, dtype: Any = np.float64
 
 def arm_kwargs(cfg: Any) -> dict[str, Any]:
     """Constructor keywords of a simulated arm from a validated ``UrdfArmConfig``
-    table (the keys both engines share, defaults of the default robot filled in)."""
+    table (the keys both engines share, the robot model's defaults filled in)."""
     from ffotsmc_cli.config import per_joint
-    from ffotsmc_cli.config.pybullet import IIWA_EE_LINK, IIWA_JOINTS
+    from ffotsmc_cli.config.robots import known_robot
 
     n = cfg.n_joints
-    names = cfg.joint_names
     ee = cfg.end_effector_link
-    if cfg.is_default_robot:
-        names = names or IIWA_JOINTS
-        ee = ee or IIWA_EE_LINK
+    robot = known_robot(cfg.model_path)
+    if ee is None and robot is not None:
+        ee = robot.end_effector_link
     a = cfg.actuator
     return {
-        "joint_names": names,
+        "joint_names": cfg.actuated_joints,
+        "locked_joints": cfg.locked_positions,
+        "package_path": list(cfg.package_path),
         "end_effector_link": ee,
         "end_effector_offset_m": tuple(cfg.end_effector_offset_m),
         "initial_position": per_joint(cfg.initial_position, n),
@@ -255,9 +256,10 @@ def choose_joints(
 
     Named joints must exist, be revolute and come in the URDF's order; unnamed,
     every revolute joint is actuated (``expected`` of them). Every movable joint
-    must be actuated: an unactuated one would swing freely under the arm (and the
-    PyBullet plant's armature correction, which spans every movable joint, would
-    be wrong). Each refusal is one ConfigError line.
+    the engine has must be actuated: the locked ones are fixed joints by then
+    (``robot_model.prepared_urdf``), and one that is neither would swing freely
+    under the arm (and the PyBullet plant's armature correction, which spans
+    every movable joint, would be wrong). Each refusal is one ConfigError line.
     """
     names = [name for name, _ in joints]
     movable = [i for i, (_, kind) in enumerate(joints) if kind != "fixed"]
@@ -284,7 +286,8 @@ def choose_joints(
     extra = [names[i] for i in movable if i not in chosen]
     if extra:
         raise ConfigError(
-            f"plant.joint_names: the URDF has movable joints that are not actuated: {', '.join(extra)}"
+            "plant.joint_names: the model has movable joints that are neither actuated nor locked: "
+            f"{', '.join(extra)}"
         )
     return chosen
 
@@ -293,7 +296,7 @@ def build_arm(cls: type[ArmT], cfg: Any, h: float, **engine: Any) -> ArmT:
     """``cls`` built from a validated ``UrdfArmConfig`` table plus the engine's own
     keywords; a bad value is one :class:`ConfigError` line."""
     try:
-        arm = cls(cfg.urdf, h, **engine, **arm_kwargs(cfg))
+        arm = cls(cfg.model_path, h, **engine, **arm_kwargs(cfg))
         try:
             arm.set_inertial(cfg.payload_kg, cfg.link_mass_scale)
         except BaseException:
@@ -326,6 +329,9 @@ class SimulatedArm(Plant):
     _ext: NDArray[np.float64] | None = None
 
     urdf: str
+    #: Joints held fixed (name -> rad or m) and the package folders of the model's meshes.
+    locked_joints: dict[str, float] = {}  # noqa: RUF012 (replaced per instance)
+    package_path: list[str] = []  # noqa: RUF012
     end_effector_link: str
     ee_offset: tuple[float, float, float]
     substeps: int
@@ -542,7 +548,7 @@ class SimulatedArm(Plant):
 
     def log_metadata(self) -> dict[str, str]:
         """What a replay tool needs to draw the robot, plus the physics and actuator model."""
-        return {
+        meta = {
             "urdf": self.urdf,
             "urdf_joint_names": json.dumps(self.joint_names),
             "end_effector_link": self.end_effector_link,
@@ -550,3 +556,18 @@ class SimulatedArm(Plant):
             "physics": json.dumps(self._physics_metadata()),
             "actuator": json.dumps(self._actuator_metadata()),
         }
+        if self.locked_joints:
+            meta["locked_joints"] = json.dumps(self.locked_joints)
+        try:
+            #: The URDF the viewers draw (Foxglove's /robot_description, Rerun's
+            #: replay): locked joints fixed where they are held, meshes as file URIs.
+            meta["robot_description"] = self.robot_description()
+        except ValueError:
+            pass  # the viewers then read the file named by "urdf", as before
+        return meta
+
+    def robot_description(self) -> str:
+        """A URDF of this arm for the viewers (module docstring of ``robot_model.py``)."""
+        from ffotsmc_cli.robot_model import prepared_urdf_text
+
+        return prepared_urdf_text(self.urdf, self.locked_joints, self.package_path, uris=True)

@@ -17,6 +17,19 @@ meshes are skipped, and the collision geometry is dropped where every link has
 its own ``<inertial>`` (contacts are off, and with ``<inertial>`` MuJoCo takes
 the inertia from the file, as PyBullet's ``URDF_USE_INERTIA_FROM_FILE`` does; it
 saves most of the load time). The root link has no joint, so the base is fixed.
+An inertia that breaks the triangle inequality (pybullet_data's xArm6 has one,
+on link2) is balanced by MuJoCo's compiler (``balanceinertia``), which MuJoCo
+needs and PyBullet does not: that link differs by the balancing on the two
+engines. The URDF is the one ``robot_model.prepared_urdf`` gives: the locked
+joints fixed at their positions, every mesh by absolute path (``package://``
+URIs resolved).
+
+An MJCF model (``plant.model = "arm.xml"``) is compiled from its file with its
+actuators removed (the drive writes ``qfrc_applied``), its locked joints
+removed and their bodies placed where the locked position puts them, its joint
+springs off, and the actuator model below in place of its own damping,
+armature and friction loss. The viewers get a URDF of its kinematic tree and
+primitive geoms (:func:`urdf_of_model`).
 ``tests/test_mujoco.py`` checks M(q) and the gravity torques against PyBullet's.
 
 * reflected rotor inertia Ja -> ``dof_armature``: MuJoCo adds it to the diagonal
@@ -52,11 +65,13 @@ Forward kinematics of a trajectory, M(q) and the bias forces run on a second
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import sys
 import xml.etree.ElementTree as ET
 from collections import deque
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -74,6 +89,7 @@ from numpy.typing import ArrayLike, NDArray
 from ffotsmc_cli.config.types import ConfigError
 from ffotsmc_cli.linalg import matvec
 from ffotsmc_cli.plants.arm_model import SimulatedArm, build_arm, choose_joints
+from ffotsmc_cli.robot_model import ModelError, is_mjcf, prepared_urdf
 
 _INTEGRATORS = {
     "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
@@ -94,19 +110,20 @@ def _keep_warning(message: str) -> None:
     WARNINGS.append(message)
 
 
-def mjcf_text(urdf: str | Path) -> str:
-    """The URDF's XML, ready for ``MjModel.from_xml_string`` (module docstring).
-
-    The ``<compiler>`` attributes are set on the URDF's own ``<mujoco>`` block if it
-    has one (its other settings are kept), else on a new one.
+def mjcf_text(
+    urdf: str | Path, locked: dict[str, float] | None = None, package_path: Sequence[str] = ()
+) -> str:
+    """The URDF's XML, ready for ``MjModel.from_xml_string`` (module docstring): as
+    ``robot_model.prepared_urdf`` gives it (locked joints fixed, meshes by absolute
+    path), collisions dropped where every link has its inertial, and the
+    ``<compiler>`` attributes set on the URDF's own ``<mujoco>`` block if it has one
+    (its other settings are kept), else on a new one.
     """
     path = Path(urdf).resolve()
     try:
-        root = ET.parse(path).getroot()
-    except (OSError, ET.ParseError) as exc:
-        raise ConfigError(f"plant.urdf: cannot read {path}: {exc}") from None
-    if root.tag != "robot":
-        raise ConfigError(f"plant.urdf: {path} is not a URDF (its root element is <{root.tag}>)")
+        root = prepared_urdf(path, locked, package_path)
+    except ModelError as exc:
+        raise ConfigError(f"plant.urdf: {exc}") from None
     links = root.findall("link")
     if links and all(link.find("inertial") is not None for link in links):
         for link in links:
@@ -120,18 +137,152 @@ def mjcf_text(urdf: str | Path) -> str:
     if compiler is None:
         compiler = ET.SubElement(block, "compiler")
     compiler.attrib.update(
-        {"strippath": "false", "meshdir": str(path.parent), "fusestatic": "false", "discardvisual": "true"}
+        {
+            "strippath": "false",
+            "meshdir": str(path.parent),
+            "fusestatic": "false",
+            "discardvisual": "true",
+            "balanceinertia": "true",
+        }
     )
     return ET.tostring(root, encoding="unicode")
 
 
-def load_model(urdf: str | Path) -> mujoco.MjModel:
-    """The compiled model of a URDF file; a compiler error is one ConfigError line."""
+def _mjcf_model(path: Path, locked: dict[str, float]) -> mujoco.MjModel:
+    """An MJCF model as the plant runs it: each locked joint removed and its body
+    put where the joint's position puts it (a fixed joint), every actuator removed
+    (the drive writes its torque into ``qfrc_applied``; an MJCF position servo
+    would otherwise pull each joint to its ctrl of 0)."""
+    spec = mujoco.MjSpec.from_file(str(path))
+    for a in list(spec.actuators):
+        spec.delete(a)
+    if locked:
+        m0 = spec.compile()  # the bodies' frames and the joints' axes, resolved
+        for name, q in locked.items():
+            jid = mujoco.mj_name2id(m0, mujoco.mjtObj.mjOBJ_JOINT, name)
+            if jid < 0:
+                raise ConfigError(f"plant.locked_joints: no joint {name!r} in {path}")
+            b = int(m0.jnt_bodyid[jid])
+            pos, quat = m0.body_pos[b].copy(), m0.body_quat[b].copy()
+            axis, anchor = m0.jnt_axis[jid].copy(), m0.jnt_pos[jid].copy()
+            d = float(q) - float(m0.qpos0[m0.jnt_qposadr[jid]])
+            rot = np.zeros(9)
+            mujoco.mju_quat2Mat(rot, quat)
+            kind = int(m0.jnt_type[jid])
+            if kind == int(mujoco.mjtJoint.mjJNT_HINGE):
+                qa = np.zeros(4)
+                mujoco.mju_axisAngle2Quat(qa, axis, d)
+                # Rotating about the anchor: pos + R (anchor - Ra anchor), quat * qa.
+                ra = np.zeros(9)
+                mujoco.mju_quat2Mat(ra, qa)
+                ra = ra.reshape(3, 3)
+                moved = anchor - (ra[:, 0] * anchor[0] + ra[:, 1] * anchor[1] + ra[:, 2] * anchor[2])
+                new_quat = np.zeros(4)
+                mujoco.mju_mulQuat(new_quat, quat, qa)
+            elif kind == int(mujoco.mjtJoint.mjJNT_SLIDE):
+                moved, new_quat = axis * d, quat
+            else:
+                moved, new_quat = np.zeros(3), quat
+            r = rot.reshape(3, 3)
+            body = spec.body(mujoco.mj_id2name(m0, mujoco.mjtObj.mjOBJ_BODY, b))
+            body.pos = pos + (r[:, 0] * moved[0] + r[:, 1] * moved[1] + r[:, 2] * moved[2])
+            body.quat = new_quat
+            with contextlib.suppress(AttributeError):
+                body.alt.type = mujoco.mjtOrientation.mjORIENTATION_QUAT
+            spec.delete(spec.joint(name))
+    return spec.compile()
+
+
+def load_model(
+    urdf: str | Path, locked: dict[str, float] | None = None, package_path: Sequence[str] = ()
+) -> mujoco.MjModel:
+    """The compiled model of a URDF or MJCF file; a compiler error is one ConfigError line."""
+    path = Path(urdf)
     try:
-        return mujoco.MjModel.from_xml_string(mjcf_text(urdf))
+        if is_mjcf(path):
+            return _mjcf_model(path.resolve(), dict(locked or {}))
+        return mujoco.MjModel.from_xml_string(mjcf_text(urdf, locked, package_path))
     except ValueError as exc:  # the compiler's message, sometimes over several lines
+        if isinstance(exc, ConfigError):
+            raise
         msg = " ".join(str(exc).split())
-        raise ConfigError(f"plant.urdf: MuJoCo cannot load {urdf}: {msg}") from None
+        key = "plant.model" if is_mjcf(path) else "plant.urdf"
+        raise ConfigError(f"{key}: MuJoCo cannot load {urdf}: {msg}") from None
+
+
+def _rpy(quat: NDArray[np.float64]) -> str:
+    """A MuJoCo quaternion (w, x, y, z) as URDF rpy text (R = Rz(y) Ry(p) Rx(r))."""
+    r = np.zeros(9)
+    mujoco.mju_quat2Mat(r, quat)
+    m = r.reshape(3, 3)
+    sp = max(-1.0, min(1.0, -float(m[2, 0])))
+    pitch = math.asin(sp)
+    if abs(sp) < 1.0 - 1e-12:
+        roll, yaw = math.atan2(m[2, 1], m[2, 2]), math.atan2(m[1, 0], m[0, 0])
+    else:
+        roll, yaw = 0.0, math.atan2(-m[0, 1], m[1, 1])
+    return f"{roll!r} {pitch!r} {yaw!r}"
+
+
+def _xyz(v: Any) -> str:
+    return " ".join(repr(float(x)) for x in v)
+
+
+def urdf_of_model(m: mujoco.MjModel, name: str = "robot") -> str:
+    """A URDF of a compiled MuJoCo model's kinematic tree, for the viewers (Foxglove's
+    /robot_description, Rerun's replay): one link per body, a revolute (prismatic,
+    continuous) joint per hinge (slide, unlimited hinge), a fixed joint for a body
+    without one, and each geom drawn as its primitive (box, sphere, cylinder; a
+    capsule as a cylinder, an ellipsoid as a sphere). Mesh geoms and planes are not
+    drawn: the frames are. The link frame is the body frame moved to the joint's
+    anchor, so that the URDF's joint sits where MuJoCo's does."""
+    bodies = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or f"body{b}" for b in range(m.nbody)]
+    bodies[0] = "world"
+    robot = ET.Element("robot", name=name)
+    anchor = np.zeros((m.nbody, 3))
+    for b in range(1, m.nbody):
+        if m.body_jntnum[b] >= 1:
+            anchor[b] = m.jnt_pos[m.body_jntadr[b]]
+    for b in range(m.nbody):
+        link = ET.SubElement(robot, "link", name=bodies[b])
+        for g in range(m.body_geomadr[b], m.body_geomadr[b] + m.body_geomnum[b]):
+            t, size = int(m.geom_type[g]), m.geom_size[g]
+            G = mujoco.mjtGeom
+            if t == G.mjGEOM_BOX:
+                shape = ("box", {"size": _xyz(2.0 * size)})
+            elif t in (G.mjGEOM_SPHERE, G.mjGEOM_ELLIPSOID):
+                shape = ("sphere", {"radius": repr(float(max(size)))})
+            elif t in (G.mjGEOM_CYLINDER, G.mjGEOM_CAPSULE):
+                shape = ("cylinder", {"radius": repr(float(size[0])), "length": repr(float(2.0 * size[1]))})
+            else:
+                continue
+            vis = ET.SubElement(link, "visual")
+            ET.SubElement(vis, "origin", xyz=_xyz(m.geom_pos[g] - anchor[b]), rpy=_rpy(m.geom_quat[g]))
+            ET.SubElement(ET.SubElement(vis, "geometry"), shape[0], shape[1])
+    for b in range(1, m.nbody):
+        parent = int(m.body_parentid[b])
+        joint = int(m.body_jntadr[b]) if m.body_jntnum[b] >= 1 else -1
+        r = np.zeros(9)
+        mujoco.mju_quat2Mat(r, m.body_quat[b])
+        r = r.reshape(3, 3)
+        a = anchor[b]
+        xyz = m.body_pos[b] - anchor[parent] + (r[:, 0] * a[0] + r[:, 1] * a[1] + r[:, 2] * a[2])
+        kind = int(m.jnt_type[joint]) if joint >= 0 else -1
+        if kind not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
+            jname, typ = f"{bodies[b]}_fixed", "fixed"
+        else:
+            jname = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, joint) or f"joint{joint}"
+            hinge = kind == int(mujoco.mjtJoint.mjJNT_HINGE)
+            typ = ("revolute" if m.jnt_limited[joint] else "continuous") if hinge else "prismatic"
+        el = ET.SubElement(robot, "joint", name=jname, type=typ)
+        ET.SubElement(el, "parent", link=bodies[parent])
+        ET.SubElement(el, "child", link=bodies[b])
+        ET.SubElement(el, "origin", xyz=_xyz(xyz), rpy=_rpy(m.body_quat[b]))
+        if typ != "fixed":
+            ET.SubElement(el, "axis", xyz=_xyz(m.jnt_axis[joint]))
+            lo, hi = (m.jnt_range[joint] if m.jnt_limited[joint] else (-1e3, 1e3))
+            ET.SubElement(el, "limit", lower=repr(float(lo)), upper=repr(float(hi)), effort="0", velocity="0")
+    return ET.tostring(robot, encoding="unicode")
 
 
 def _full_mass_matrix(m: mujoco.MjModel, d: mujoco.MjData) -> NDArray[np.float64]:
@@ -158,6 +309,8 @@ class MuJoCoArm(SimulatedArm):
         h: float,
         *,
         joint_names: list[str] | None = None,
+        locked_joints: dict[str, float] | None = None,
+        package_path: Sequence[str] = (),
         end_effector_link: str | None = None,
         end_effector_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
         initial_position: ArrayLike | None = None,
@@ -185,6 +338,9 @@ class MuJoCoArm(SimulatedArm):
             raise ValueError(f"frictionloss must be 'hard' or 'soft', got {frictionloss!r}")
         self.h = float(h)
         self.urdf = str(Path(urdf).resolve())
+        self.is_mjcf = is_mjcf(self.urdf)
+        self.locked_joints = {k: float(v) for k, v in (locked_joints or {}).items()}
+        self.package_path = [str(d) for d in package_path]
         self.substeps = int(substeps)
         self.integrator = integrator
         self.frictionloss = frictionloss
@@ -197,7 +353,7 @@ class MuJoCoArm(SimulatedArm):
         self._fk: mujoco.MjData | None = None
         if mujoco.get_mju_user_warning() is None:  # keep a handler someone else installed
             mujoco.set_mju_user_warning(_keep_warning)
-        m = self.model = load_model(self.urdf)
+        m = self.model = load_model(self.urdf, self.locked_joints, self.package_path)
         self._setup(joint_names, end_effector_link, expected_joints)
         self.ee_offset = tuple(float(v) for v in end_effector_offset_m)  # type: ignore[assignment]
         if len(self.ee_offset) != 3:
@@ -221,6 +377,7 @@ class MuJoCoArm(SimulatedArm):
         m.dof_armature[:] = 0.0
         m.dof_damping[:] = 0.0
         m.dof_frictionloss[:] = 0.0
+        m.jnt_stiffness[:] = 0.0  # an MJCF model's joint springs: none, as in a URDF
         m.dof_armature[dofs] = self.rotor_inertia
         m.dof_damping[dofs] = self.viscous
         m.dof_frictionloss[dofs] = self.coulomb
@@ -388,6 +545,13 @@ class MuJoCoArm(SimulatedArm):
     def true_state(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The simulator's exact joint positions and velocities now (for tests)."""
         return self._qpos.copy(), self._qvel.copy()
+
+    def robot_description(self) -> str:
+        """The viewers' URDF: for an MJCF model, :func:`urdf_of_model` of the model
+        the plant runs (locked joints already welded); for a URDF, the base class's."""
+        if self.is_mjcf:
+            return urdf_of_model(self.model, Path(self.urdf).stem)
+        return super().robot_description()
 
     def _physics_metadata(self) -> dict[str, Any]:
         return {

@@ -37,14 +37,19 @@ Actuator model, per joint j (see docs/sim-iiwa.md for the defaults)
   That is one Jacobi sweep of the friction problem: exact for one sticking
   joint and for sliding ones, with a small creep when coupled joints stick
   together.
-  Cost per physics step: one inverse dynamics call (b) and one (14 x 21)
+  Cost per physics step: one inverse dynamics call (b) and one (2n x 3n)
   matrix product with [b, tau, qd]; the matrices are rebuilt from M(q) (one
-  mass matrix, one 7 x 7 inverse) every ``mass_matrix_period`` control
+  mass matrix, one n x n inverse) every ``mass_matrix_period`` control
   periods, since M changes little in 20 ms (the docs give the measured effect).
   With Ja = cv = Fc = 0 none of this runs and tau goes to PyBullet directly.
 * torque limit, encoder (quantisation, backward-difference velocity) and
   measurement delay: the model both simulated arms share,
   ``plants/arm_model.py`` (:class:`~ffotsmc_cli.plants.arm_model.SimulatedArm`).
+
+The URDF is loaded as ``robot_model.prepared_urdf`` gives it: the locked joints
+(``plant.locked_joints`` and every movable joint not actuated) are fixed joints
+at their positions, so every movable joint PyBullet sees is actuated, and mesh
+names (``package://`` URIs included) are absolute paths.
 
 Forward kinematics of a whole trajectory runs on a second DIRECT client with
 the same URDF, so it never disturbs the simulation.
@@ -56,7 +61,9 @@ import contextlib
 import math
 import os
 import sys
+import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -66,6 +73,7 @@ from numpy.typing import NDArray
 from ffotsmc_cli.config.types import ConfigError
 from ffotsmc_cli.linalg import inverse, matmul, matvec
 from ffotsmc_cli.plants.arm_model import SimulatedArm, build_arm, choose_joints
+from ffotsmc_cli.robot_model import ModelError, prepared_urdf_text
 
 
 def _import_pybullet():  # noqa: ANN202
@@ -105,14 +113,27 @@ def _c_stdout_silenced():  # noqa: ANN202
         os.close(saved)
 
 
-def _load(client: int, urdf: str) -> int:
+def _load(
+    client: int, urdf: str, locked: dict[str, float] | None = None, package_path: Sequence[str] = ()
+) -> int:
+    """Load the URDF as ``robot_model.prepared_urdf`` gives it (locked joints fixed,
+    meshes by absolute path, ``package://`` resolved), from a temporary copy."""
     try:
+        text = prepared_urdf_text(urdf, locked, package_path)
+    except ModelError as exc:
+        raise ConfigError(f"plant.urdf: {exc}") from None
+    fd, tmp = tempfile.mkstemp(suffix=".urdf", prefix="ffotsmc-")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
         with _c_stdout_silenced():
             return p.loadURDF(
-                urdf, useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client
+                tmp, useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client
             )
     except p.error as exc:
         raise ConfigError(f"plant.urdf: PyBullet cannot load {urdf}: {exc}") from None
+    finally:
+        os.unlink(tmp)
 
 
 def _scale_links(client: int, body: int, ee: int, payload_kg: float, scale: float) -> None:
@@ -139,6 +160,8 @@ class PyBulletArm(SimulatedArm):
         h: float,
         *,
         joint_names: list[str] | None = None,
+        locked_joints: dict[str, float] | None = None,
+        package_path: Sequence[str] = (),
         end_effector_link: str | None = None,
         end_effector_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
         initial_position: NDArray[np.float64] | list[float] | None = None,
@@ -158,6 +181,8 @@ class PyBulletArm(SimulatedArm):
             raise ValueError(f"sample time h must be > 0, got {h}")
         self.h = float(h)
         self.urdf = str(Path(urdf).resolve())
+        self.locked_joints = {k: float(v) for k, v in (locked_joints or {}).items()}
+        self.package_path = [str(d) for d in package_path]
         self.substeps = int(substeps)
         #: The second difference of the position over a period sees this share of
         #: the torque held in the latest period (the rest: the one before). For
@@ -200,7 +225,7 @@ class PyBulletArm(SimulatedArm):
 
     def _setup(self, joint_names: list[str] | None, ee_link: str | None, expected: int | None) -> None:
         c = self._c
-        body = _load(c, self.urdf)
+        body = _load(c, self.urdf, self.locked_joints, self.package_path)
         self._body = body
         infos = [
             p.getJointInfo(body, j, physicsClientId=c) for j in range(p.getNumJoints(body, physicsClientId=c))
@@ -420,7 +445,7 @@ class PyBulletArm(SimulatedArm):
             )
         if self._fk_client is None:
             self._fk_client = p.connect(p.DIRECT)
-            self._fk_body = _load(self._fk_client, self.urdf)
+            self._fk_body = _load(self._fk_client, self.urdf, self.locked_joints, self.package_path)
             if self.payload_kg or self.link_mass_scale != 1.0:
                 _scale_links(self._fk_client, self._fk_body, self._ee, self.payload_kg, self.link_mass_scale)
         c, body, idx, ee = self._fk_client, self._fk_body, self._idx, self._ee

@@ -4,7 +4,10 @@ Written into the run's own MCAP file through the writer's generic channel API
 (``LogWriter.add_channel`` / ``write_raw``), in the file's ros2msg/CDR family
 (topics and schemas: ``logs/schema.py``):
 
-* ``/robot_description``: the URDF text, once at the start;
+* ``/robot_description``: the URDF text, once at the start (the plant's
+  ``robot_description`` metadata where it gives one: locked joints fixed,
+  ``package://`` meshes resolved to ``file://`` URIs, an MJCF model as a URDF of
+  its tree and primitive geoms);
 * ``/tf_static``: once, the fixed joints and the end-effector frame;
 * ``/tf``: every ``every``-th tick, the parent -> child transform of each
   driven joint at the measured x (``viewer/urdf_kinematics.py``);
@@ -76,16 +79,19 @@ def kinematics_from_metadata(meta: dict[str, str], joint_names: list[str]) -> Ar
     gives), or None when the plant names no URDF. A URDF that cannot be used
     raises :class:`UrdfError` (one line)."""
     path = meta.get("urdf", "")
-    if not path:
+    description = meta.get("robot_description", "")
+    if not path and not description:
         return None
-    if not Path(path).is_file():
+    if not description and not Path(path).is_file():
         raise UrdfError(f"URDF {path} not found")
     try:
         names = json.loads(meta.get("urdf_joint_names", "") or "null") or joint_names
         offset = json.loads(meta.get("end_effector_offset_m", "") or "null") or (0.0, 0.0, 0.0)
     except ValueError:
         names, offset = joint_names, (0.0, 0.0, 0.0)
-    model = UrdfModel.from_file(path)
+    # The plant's own description: locked joints fixed where they are held, meshes as
+    # file URIs (package:// resolved), an MJCF model's tree; else the file itself.
+    model = UrdfModel.from_string(description) if description else UrdfModel.from_file(path)
     return ArmKinematics(model, list(names), meta.get("end_effector_link") or None, tuple(offset))
 
 

@@ -50,7 +50,7 @@ from numpy.typing import NDArray
 from ffotsmc_cli.viewer.live_sender import row_fields
 
 #: What the sender needs of the run's metadata for the 3D arm and /tf.
-_URDF_KEYS = ("urdf", "urdf_joint_names", "end_effector_link", "end_effector_offset_m")
+_URDF_KEYS = ("urdf", "robot_description", "urdf_joint_names", "end_effector_link", "end_effector_offset_m")
 #: How long the view waits for its sender to start (s).
 READY_TIMEOUT_S = 60.0
 #: Linux's fcntl to resize a pipe (fcntl.F_SETPIPE_SZ where the module has it).

@@ -93,7 +93,7 @@ class RerunOutput:
 
         self.L = L
         meta = cfg.get("metadata", {})
-        tree = L.load_urdf_tree(Path(meta["urdf"]), notes) if meta.get("urdf") else None
+        tree = L.load_tree_from_metadata(meta, notes)
         self.layout = L.Layout(
             joint_names=list(cfg["joint_names"]),
             revolute=list(cfg["revolute"]),

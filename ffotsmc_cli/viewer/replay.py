@@ -256,11 +256,9 @@ def _port_open(port: int) -> bool:
 
 
 def load_urdf(log: RunLog, notes: list[str]) -> Any | None:
-    """The arm's URDF tree when the log names one that exists; else None (with a note)."""
-    raw = log.meta.get("urdf", "")
-    if not raw:
-        return None
-    return L.load_urdf_tree(Path(raw), notes)
+    """The arm's URDF tree when the log describes one (``rerun_layout.load_tree_from_metadata``);
+    else None (with a note)."""
+    return L.load_tree_from_metadata(log.meta, notes)
 
 
 def make_sinks(

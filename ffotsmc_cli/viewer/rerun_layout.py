@@ -204,6 +204,39 @@ def load_urdf_tree(path: Path, notes: list[str]) -> Any | None:
         return None
 
 
+def load_tree_from_metadata(meta: dict[str, str], notes: list[str]) -> Any | None:
+    """Rerun's URDF tree of a run's arm: the ``robot_description`` the plant logged
+    (its locked joints fixed, meshes by absolute path, an MJCF model's tree) from a
+    temporary copy, else the file named by ``urdf``; None (with a note) without one."""
+    text = meta.get("robot_description", "")
+    if text:
+        import atexit
+        import shutil
+        import tempfile
+
+        folder = Path(tempfile.mkdtemp(prefix="ffotsmc-urdf-"))
+        # Rerun loads the meshes when the tree is logged: the copy lives until exit.
+        atexit.register(shutil.rmtree, folder, True)
+        name = Path(meta.get("urdf", "") or "robot.urdf").stem or "robot"
+        path = folder / f"{name}.urdf"
+        path.write_text(_plain_mesh_paths(text))
+        return load_urdf_tree(path, notes)
+    raw = meta.get("urdf", "")
+    return load_urdf_tree(Path(raw), notes) if raw else None
+
+
+def _plain_mesh_paths(text: str) -> str:
+    """``file://`` mesh URIs as plain paths (what Rerun's URDF loader opens)."""
+    import re
+    import urllib.parse
+
+    return re.sub(
+        r'(<mesh\b[^>]*\bfilename\s*=\s*")file://([^"]+)(")',
+        lambda m: m.group(1) + urllib.parse.unquote(m.group(2)) + m.group(3),
+        text,
+    )
+
+
 def joint_map(
     tree: Any, urdf_joint_names: str, joint_names: list[str], notes: list[str]
 ) -> list[tuple[int, Any]]:
@@ -302,6 +335,7 @@ __all__ = [
     "blueprint",
     "joint_entities",
     "joint_map",
+    "load_tree_from_metadata",
     "load_urdf_tree",
     "log_end_effector_static",
     "log_styles",
