@@ -213,3 +213,26 @@ def test_bad_plant_table_is_one_line(plant, message, tmp_path):
     )
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+@pytest.mark.parametrize(
+    "model", ["pybullet_data:franka_panda/panda.urdf", "pybullet_data:xarm/xarm6_robot.urdf"]
+)
+def test_init_writes_a_config_that_validates_and_completes_a_run(model, tmp_path):
+    out = tmp_path / "my-arm.toml"
+    proc = subprocess.run(
+        [sys.executable, "-m", "ffotsmc_cli.cli", "init", model, "--out", str(out), "--identify-s", "8"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "Before this config goes onto the real arm" in proc.stdout
+    text = out.read_text()
+    for key in ("joint_names", "initial_position", "Mo", "lambda1", "torque_limit"):
+        assert f"\n{key} = " in text
+    assert "# Gains by one rule" in text and (tmp_path / "my-arm-task.toml").is_file()
+    exp, _ = load_experiment(out)
+    short = exp.model_copy(update={"run": exp.run.model_copy(update={"duration_s": STEPS * H})})
+    res = run_experiment(short, text, log_path=tmp_path / "run.mcap", progress=False, config_label=str(out))
+    assert res.status == "completed" and res.samples == STEPS, (res.status, res.reason)

@@ -443,10 +443,10 @@ def _main(
 
 
 def _register_commands() -> None:
-    """Commands that live in modules of their own: identify, emulate, info, replay, export, sweep, tune."""
-    from ffotsmc_cli.cli import emulate, export, identify, sweep, tune, view
+    """Commands that live in modules of their own: identify, init, emulate, info, replay, export, sweep, tune."""
+    from ffotsmc_cli.cli import emulate, export, identify, init, sweep, tune, view
 
-    for module in (identify, emulate, view, export, sweep, tune):
+    for module in (identify, init, emulate, view, export, sweep, tune):
         module.register(app)
     for command in app.registered_commands:
         _plain_metavars(command.callback)
