@@ -45,6 +45,7 @@ CLI_COMMANDS = {
     "replay",
     "export",
     "identify",
+    "init",
     "emulate",
     "sweep",
     "tune",
