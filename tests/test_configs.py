@@ -50,9 +50,14 @@ def _check_trajectory_file(path) -> None:  # noqa: ANN001
     n = len(data["waypoint"][0]["position"])
     traj = load_waypoints(path, n)  # checks positions and speeds against the file's limits
     assert traj.duration_s > 0
-    # The file's limits must lie inside the robot's own (the default iiwa's URDF).
+    # The file's limits must lie inside the robot's own (the default iiwa's URDF, or the
+    # robot its name says).
     scale = math.pi / 180 if data["units"] == "deg" else 1.0
-    urdf = list(_urdf_limits(resolve_urdf(DEFAULT_URDF)).values())
+    robot = {
+        "assembly-panda.toml": "pybullet_data:franka_panda/panda.urdf",
+        "assembly-xarm6.toml": "pybullet_data:xarm/xarm6_robot.urdf",
+    }.get(path.name, DEFAULT_URDF)
+    urdf = list(_urdf_limits(resolve_urdf(robot)).values())
     lim = data["limits"]
     for j in range(n):
         lo = np.broadcast_to(lim["position_min"], n)[j] * scale

@@ -140,10 +140,12 @@ def init_command(
                 )
                 typer.echo(f"note: {why[:300]}; Mo, Co from the model instead", err=True)
             else:
-                snippet = result.toml_snippet(f"init {model}")
+                snippet = result.toml_snippet(model).replace("`ffotsmc identify ", "`ffotsmc init ")
                 comment = "\n".join(ln for ln in snippet.splitlines() if ln.startswith("#"))
                 mo = [f.Mo for f in result.fits]
                 co = [max(0.0, f.Co) for f in result.fits]
+                if any(f.Co < 0 for f in result.fits):
+                    comment += "\n# (A negative Co of the fit, friction the Coulomb term took, is written as 0.)"
 
         final = I.config_text(model=written, mo=mo, co=co, ident_comment=comment, **args)
         write_out(task, task_text, "--out", force)

@@ -139,9 +139,9 @@ def waypoint_file(joints: list[Joint], model_label: str) -> tuple[str, list[floa
         "[limits]",
         "# The model's position limits (+-2 pi where it gives none) and velocity limits",
         f"# ({DEFAULT_VELOCITY_RAD_S:g} rad/s where it gives none).",
-        f"position_min = {_list(lo)}",
-        f"position_max = {_list(hi)}",
-        f"velocity_max = {_list(vmax)}",
+        f"position_min = [{', '.join(repr(float(v)) for v in lo)}]",
+        f"position_max = [{', '.join(repr(float(v)) for v in hi)}]",
+        f"velocity_max = [{', '.join(repr(float(v)) for v in vmax)}]",
         f"acceleration_max = {_list([ACCELERATION_RAD_S2] * len(joints))}",
     ]
     t = 0.0
