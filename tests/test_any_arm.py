@@ -236,3 +236,23 @@ def test_init_writes_a_config_that_validates_and_completes_a_run(model, tmp_path
     short = exp.model_copy(update={"run": exp.run.model_copy(update={"duration_s": STEPS * H})})
     res = run_experiment(short, text, log_path=tmp_path / "run.mcap", progress=False, config_label=str(out))
     assert res.status == "completed" and res.samples == STEPS, (res.status, res.reason)
+
+
+def test_an_mjcf_run_reruns_from_its_log(tmp_path):
+    """``run --from-log``: the model file is an input of the run like a URDF (attached)."""
+    (tmp_path / "two.xml").write_text(TWO_LINK_MJCF)
+    _exp, log = _run(_config(tmp_path, 'type = "mujoco"\nmodel = "two.xml"', 2), tmp_path)
+    inputs = json.loads(log.meta["inputs"])
+    assert "plant.model" in inputs and "plant.urdf" not in inputs
+    (tmp_path / "two.xml").unlink()  # the log's copy is used
+    proc = subprocess.run(
+        [sys.executable, "-m", "ffotsmc_cli.cli", "run", "--from-log", str(log.path), "--log",
+         str(tmp_path / "again.mcap"), "-q"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 0, proc.stderr
+    again = read_log(tmp_path / "again.mcap")
+    assert np.array_equal(again.data["x"], log.data["x"])

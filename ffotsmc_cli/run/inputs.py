@@ -32,7 +32,7 @@ from ffotsmc_cli.files import open_regular
 from ffotsmc_cli.logs.integrity import MAX_ATTACHMENT
 
 #: Names of config fields that hold the path of a file the run reads.
-PATH_FIELDS = ("file", "urdf", "dbc")
+PATH_FIELDS = ("file", "urdf", "model", "dbc")
 INPUT_PREFIX = "input/"
 #: A key of the ``inputs`` metadata: a dotted config key ending in a file field.
 _INPUT_KEY = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*\.(" + "|".join(PATH_FIELDS) + ")")
@@ -49,6 +49,8 @@ def input_files(exp: BaseModel) -> dict[str, Path]:
             for name in type(model).model_fields:
                 value = getattr(model, name)
                 key = f"{prefix}{name}"
+                if name == "urdf" and getattr(model, "model", None):
+                    continue  # plant.model given: plant.urdf is only its unused default
                 if name in PATH_FIELDS and isinstance(value, str) and Path(value).is_file():
                     out[key] = Path(value)
                 else:
