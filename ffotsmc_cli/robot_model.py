@@ -261,7 +261,9 @@ def prepared_urdf(
         target = resolve_mesh(name, p, package_path)
         if target is None:
             where = ", ".join(str(d) for d in [*package_path, p.parent]) + " and the folders above it"
-            raise ModelError(f"mesh {name} not found (looked in {where}); add its folder to plant.package_path")
+            raise ModelError(
+                f"mesh {name} not found (looked in {where}); add its folder to plant.package_path"
+            )
         mesh.set("filename", target.as_uri() if uris else str(target))
     locked = dict(locked or {})
     by_name = {el.get("name", ""): el for el in root.findall("joint")}

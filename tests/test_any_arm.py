@@ -34,12 +34,14 @@ def two_link_urdf(path: Path, gripper: bool = False) -> Path:
         finger = (
             f'<link name="finger">{inertial}</link>'
             '<joint name="finger_joint" type="prismatic"><parent link="link2"/><child link="finger"/>'
-            '<origin xyz="0 0 0.3"/><axis xyz="1 0 0"/><limit lower="0" upper="0.04" effort="20" velocity="0.2"/>'
+            '<origin xyz="0 0 0.3"/><axis xyz="1 0 0"/>'
+            '<limit lower="0" upper="0.04" effort="20" velocity="0.2"/>'
             "</joint>"
         )
     path.write_text(
         '<robot name="two_link">'
-        '<link name="base"><inertial><mass value="1"/><inertia ixx="1" iyy="1" izz="1" ixy="0" ixz="0" iyz="0"/>'
+        '<link name="base"><inertial><mass value="1"/>'
+        '<inertia ixx="1" iyy="1" izz="1" ixy="0" ixz="0" iyz="0"/>'
         "</inertial></link>"
         f'<link name="link1">{inertial}</link><link name="link2">{inertial}</link>'
         '<joint name="j1" type="revolute"><parent link="base"/><child link="link1"/><origin xyz="0 0 0.1"/>'
@@ -189,11 +191,15 @@ def test_mjcf_model_runs_and_replays(tmp_path):
 BAD = [
     ('type = "mujoco"\nurdf = "two.urdf"\nmodel = "two.urdf"', "plant.model, plant.urdf: give one"),
     ('type = "pybullet"\nmodel = "two.xml"', "PyBullet loads URDF files only"),
-    ('type = "pybullet"\nurdf = "two.urdf"\njoint_names = ["j1", "j2"]\nlock_unnamed = false',
-     "neither actuated nor locked: finger_joint"),
+    (
+        'type = "pybullet"\nurdf = "two.urdf"\njoint_names = ["j1", "j2"]\nlock_unnamed = false',
+        "neither actuated nor locked: finger_joint",
+    ),
     ('type = "pybullet"\nurdf = "two.urdf"\nlocked_joints = {finger_joint = 0.5}', "outside its limits"),
-    ('type = "pybullet"\nurdf = "two.urdf"\n[plant.actuator]\nviscous = [1, 2, 3]',
-     "plant.actuator.viscous: expected 1 or 2 values"),
+    (
+        'type = "pybullet"\nurdf = "two.urdf"\n[plant.actuator]\nviscous = [1, 2, 3]',
+        "plant.actuator.viscous: expected 1 or 2 values",
+    ),
     ('type = "mujoco"\nurdf = "noeffort.urdf"', "plant.actuator.torque_limit: required for this robot"),
 ]
 
@@ -209,7 +215,10 @@ def test_bad_plant_table_is_one_line(plant, message, tmp_path):
     with pytest.raises(ConfigError, match=message.replace("(", r"\(")):
         load_experiment(path)
     proc = subprocess.run(
-        [sys.executable, "-m", "ffotsmc_cli.cli", "validate", str(path)], capture_output=True, text=True, timeout=120
+        [sys.executable, "-m", "ffotsmc_cli.cli", "validate", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
@@ -246,8 +255,17 @@ def test_an_mjcf_run_reruns_from_its_log(tmp_path):
     assert "plant.model" in inputs and "plant.urdf" not in inputs
     (tmp_path / "two.xml").unlink()  # the log's copy is used
     proc = subprocess.run(
-        [sys.executable, "-m", "ffotsmc_cli.cli", "run", "--from-log", str(log.path), "--log",
-         str(tmp_path / "again.mcap"), "-q"],
+        [
+            sys.executable,
+            "-m",
+            "ffotsmc_cli.cli",
+            "run",
+            "--from-log",
+            str(log.path),
+            "--log",
+            str(tmp_path / "again.mcap"),
+            "-q",
+        ],
         capture_output=True,
         text=True,
         timeout=300,

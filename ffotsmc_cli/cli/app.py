@@ -443,7 +443,8 @@ def _main(
 
 
 def _register_commands() -> None:
-    """Commands that live in modules of their own: identify, init, emulate, info, replay, export, sweep, tune."""
+    """Commands that live in modules of their own: identify, init, emulate, info, replay, export,
+    sweep, tune."""
     from ffotsmc_cli.cli import emulate, export, identify, init, sweep, tune, view
 
     for module in (identify, init, emulate, view, export, sweep, tune):

@@ -18,7 +18,9 @@ def init_command(
     model: str = typer.Argument(
         ..., help="The robot's URDF (or MJCF .xml, MuJoCo only): a path or pybullet_data:<path>."
     ),
-    out: Path = typer.Option(..., "--out", help="The config to write (its task beside it, <name>-task.toml)."),
+    out: Path = typer.Option(
+        ..., "--out", help="The config to write (its task beside it, <name>-task.toml)."
+    ),
     engine: str | None = typer.Option(
         None, "--engine", help="pybullet | mujoco (default: pybullet for a URDF, mujoco for MJCF)."
     ),
@@ -56,10 +58,7 @@ def init_command(
     check_out(task, "--out (its task file)", force)
     name = re.sub(r"[^A-Za-z0-9._-]", "-", out.stem) or "my-arm"
     # The model as the config names it: pybullet_data's own name, else relative to the config.
-    if model.startswith(PYBULLET_DATA):
-        written = model
-    else:
-        written = os.path.relpath(path, out.resolve().parent)
+    written = model if model.startswith(PYBULLET_DATA) else os.path.relpath(path, out.resolve().parent)
     key = "model" if mjcf else "urdf"
     try:
         draft = parse_experiment(
@@ -105,14 +104,20 @@ def init_command(
             exp, text = load_experiment(tmp_cfg)
             typer.echo(
                 f"{len(joints)} joints: {', '.join(plant_cfg.actuated_joints)}"
-                + (f"; locked: {', '.join(plant_cfg.locked_positions)}" if plant_cfg.locked_positions else ""),
+                + (
+                    f"; locked: {', '.join(plant_cfg.locked_positions)}" if plant_cfg.locked_positions else ""
+                ),
                 err=True,
             )
             typer.echo(f"identifying Mo, Co on {engine} (3 passes of {identify_s:g} s) ...", err=True)
             result, why = None, ""
             try:
                 result = identify(exp, duration_s=identify_s, passes=3, config_text=text)
-                bad = [nm for nm, f in zip(result.joint_names, result.fits, strict=True) if f.Mo <= 0 or f.r2 < 0.8]
+                bad = [
+                    nm
+                    for nm, f in zip(result.joint_names, result.fits, strict=True)
+                    if f.Mo <= 0 or f.r2 < 0.8
+                ]
                 if bad:
                     why = f"the fit of {', '.join(bad)} is poor (R^2 < 0.8 or Mo <= 0)"
             except (IdentificationStopped, FloatingPointError) as exc:
@@ -134,8 +139,8 @@ def init_command(
                         f"# Not identified: {why[:300]}; the decentralised excitation PID of",
                         "# `ffotsmc identify` cannot hold this arm (strongly coupled joints). Instead the",
                         "# model's own numbers: Mo = the diagonal of M(q) at the task's mean pose",
-                        f"# [{', '.join(f'{math.degrees(v):.2f}' for v in pose)}] deg (rotor included), Co = the",
-                        "# drive's viscous friction (plant.actuator.viscous).",
+                        f"# [{', '.join(f'{math.degrees(v):.2f}' for v in pose)}] deg (rotor included),",
+                        "# Co = the drive's viscous friction (plant.actuator.viscous).",
                     ]
                 )
                 typer.echo(f"note: {why[:300]}; Mo, Co from the model instead", err=True)
@@ -145,7 +150,9 @@ def init_command(
                 mo = [f.Mo for f in result.fits]
                 co = [max(0.0, f.Co) for f in result.fits]
                 if any(f.Co < 0 for f in result.fits):
-                    comment += "\n# (A negative Co of the fit, friction the Coulomb term took, is written as 0.)"
+                    comment += (
+                        "\n# (A negative Co of the fit, friction the Coulomb term took, is written as 0.)"
+                    )
 
         final = I.config_text(model=written, mo=mo, co=co, ident_comment=comment, **args)
         write_out(task, task_text, "--out", force)

@@ -108,7 +108,8 @@ class ActuatorConfig(_Model):
 
     def fill_defaults(self, model: str, joints: list[JointInfo], names: list[str]) -> None:
         """Each key left out (None) from the robot's defaults or the rule (class docstring)."""
-        missing = [k for k in ("rotor_inertia", "viscous", "coulomb", "torque_limit") if getattr(self, k) is None]
+        keys = ("rotor_inertia", "viscous", "coulomb", "torque_limit")
+        missing = [k for k in keys if getattr(self, k) is None]
         if not missing:
             return
         robot = known_robot(model)

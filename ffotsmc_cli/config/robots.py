@@ -47,7 +47,10 @@ def rule_defaults(torque_limit: list[float]) -> dict[str, list[float]]:
     }
 
 
-_RULE = "the rule of config/robots.py from the torque limit (rotor inertia 1e-3 s^2, viscous 0.01 s, Coulomb 1.5 % of it)"
+_RULE = (
+    "the rule of config/robots.py from the torque limit "
+    "(rotor inertia 1e-3 s^2, viscous 0.01 s, Coulomb 1.5 % of it)"
+)
 
 ROBOTS: dict[str, RobotDefaults] = {
     "kuka_iiwa/model.urdf": RobotDefaults(
@@ -61,7 +64,8 @@ ROBOTS: dict[str, RobotDefaults] = {
             "torque_limit": [320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0],
         },
         sources={
-            "rotor_inertia": "estimate from the paper's wrist Mo (section 2.1), larger motors proximally (docs/sim-iiwa.md)",
+            "rotor_inertia": "estimate from the paper's wrist Mo (section 2.1), larger motors "
+            "proximally (docs/sim-iiwa.md)",
             "viscous": "the paper's identified Co of its 7-axis arm (section 2.1)",
             "coulomb": "about 1.5 % of the torque limit, usual for harmonic-drive joints",
             "torque_limit": "KUKA LBR iiwa 14 R820 data sheet",
@@ -73,7 +77,8 @@ ROBOTS: dict[str, RobotDefaults] = {
         end_effector_link="panda_hand",
         actuator=rule_defaults([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]),
         sources={
-            "torque_limit": "Franka's data sheet (tau_max 87 N m on joints 1-4, 12 N m on 5-7; the URDF's effort agrees)",
+            "torque_limit": "Franka's data sheet (tau_max 87 N m on joints 1-4, 12 N m on 5-7; "
+            "the URDF's effort agrees)",
             "rotor_inertia": _RULE,
             "viscous": _RULE,
             "coulomb": _RULE,

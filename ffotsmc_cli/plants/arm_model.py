@@ -44,6 +44,7 @@ and ``_physics_metadata``. What both do alike when they are built is here too:
 from __future__ import annotations
 
 import abc
+import contextlib
 import json
 import math
 from collections.abc import Callable, Sequence
@@ -558,12 +559,11 @@ class SimulatedArm(Plant):
         }
         if self.locked_joints:
             meta["locked_joints"] = json.dumps(self.locked_joints)
-        try:
-            #: The URDF the viewers draw (Foxglove's /robot_description, Rerun's
-            #: replay): locked joints fixed where they are held, meshes as file URIs.
+        # The URDF the viewers draw (Foxglove's /robot_description, Rerun's replay):
+        # locked joints fixed where they are held, meshes as file URIs. Without it
+        # the viewers read the file named by "urdf", as before.
+        with contextlib.suppress(ValueError):
             meta["robot_description"] = self.robot_description()
-        except ValueError:
-            pass  # the viewers then read the file named by "urdf", as before
         return meta
 
     def robot_description(self) -> str:

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -76,7 +75,9 @@ def _pattern(base: list[float], n: int) -> np.ndarray:
     return np.array([base[j % len(base)] for j in range(n)])
 
 
-def task_waypoints(joints: list[Joint], home: list[float]) -> tuple[list[tuple[str, list[float], float]], float]:
+def task_waypoints(
+    joints: list[Joint], home: list[float]
+) -> tuple[list[tuple[str, list[float], float]], float]:
     """(name, position, dwell) of each waypoint and the move time (module docstring)."""
     n = len(joints)
     q0 = np.array(home)
@@ -182,8 +183,10 @@ def config_text(
     locked = exp_plant.locked_positions
     act = exp_plant.actuator
     robot = f"the {title}" if title else "this robot"
-    src = "config/robots.py (its defaults for this robot, with sources)" if title else (
-        "the rule of config/robots.py from the torque limits (the model's effort limits)"
+    src = (
+        "config/robots.py (its defaults for this robot, with sources)"
+        if title
+        else ("the rule of config/robots.py from the torque limits (the model's effort limits)")
     )
     lines = [
         f'name = "{name}"',
@@ -197,16 +200,17 @@ def config_text(
         f'type = "{engine}"',
         f"{key} = {value}",
         "# Actuated: the [plant] defaults (config/robots.py knows "
-        + ("this robot" if title else "no defaults for this robot: every revolute joint") + ").",
+        + ("this robot" if title else "no defaults for this robot: every revolute joint")
+        + ").",
         f"joint_names = [{', '.join(chr(34) + j.name + chr(34) for j in joints)}]",
     ]
     if locked:
         lines.append("# Every other movable joint is locked (a fixed joint) at its home position:")
-        lines.append(
-            "locked_joints = { " + ", ".join(f'{k} = {_num(v)}' for k, v in locked.items()) + " }"
-        )
+        lines.append("locked_joints = { " + ", ".join(f"{k} = {_num(v)}" for k, v in locked.items()) + " }")
     lines += [
-        "# End effector: " + ("the robot's default link" if title else "the child link of the last actuated joint") + ".",
+        "# End effector: "
+        + ("the robot's default link" if title else "the child link of the last actuated joint")
+        + ".",
         f'end_effector_link = "{ee_link}"',
         "# Start where the task starts (home: the middle of each joint's range).",
         f"initial_position = {_list(home)}",
