@@ -4,8 +4,10 @@ MJCF model, on both engines; and the one-line errors of the ``[plant]`` table.""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
+import urllib.parse
 from pathlib import Path
 
 import numpy as np
@@ -153,7 +155,11 @@ def test_six_joint_xarm6_runs_with_package_meshes_on_mujoco(tmp_path):
     plant = 'type = "mujoco"\nurdf = "pybullet_data:xarm/xarm6_robot.urdf"'
     exp, log = _run(_config(tmp_path, plant, 6, mo=0.3, q0="-0.2"), tmp_path)
     assert exp.plant.n_joints == 6 and len(log.data["x"][0]) == 6
-    assert "package://" not in log.meta["robot_description"]
+    # What Foxglove's /robot_description and Rerun get: every mesh a file URI that exists.
+    desc = log.meta["robot_description"]
+    meshes = re.findall(r'<mesh filename="([^"]+)"', desc)
+    assert meshes and "package://" not in desc
+    assert all(m.startswith("file://") and Path(urllib.parse.urlparse(m).path).is_file() for m in meshes)
 
 
 @pytest.mark.parametrize("engine", ["pybullet", "mujoco"])
@@ -274,3 +280,24 @@ def test_an_mjcf_run_reruns_from_its_log(tmp_path):
     assert proc.returncode == 0, proc.stderr
     again = read_log(tmp_path / "again.mcap")
     assert np.array_equal(again.data["x"], log.data["x"])
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["nope.urdf"], "URDF file not found"),
+        (["arm.xml", "--engine", "pybullet"], "runs on mujoco only"),
+        (["arm.xml", "--engine", "bullet"], "expected pybullet or mujoco"),
+    ],
+)
+def test_init_bad_input_is_one_line(args, message, tmp_path):
+    (tmp_path / "arm.xml").write_text(TWO_LINK_MJCF)
+    proc = subprocess.run(
+        [sys.executable, "-m", "ffotsmc_cli.cli", "init", *args, "--out", "x.toml"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.toml").exists()
