@@ -70,7 +70,7 @@ def _parse(path: Path) -> ET.Element:
     try:
         return ET.parse(path).getroot()
     except (OSError, ET.ParseError) as exc:
-        raise ModelError(f"cannot load {path}: {exc}") from None
+        raise ModelError(f"cannot load {path}: cannot read it as XML ({exc})") from None
 
 
 def _float(text: str | None) -> float | None:

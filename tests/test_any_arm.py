@@ -301,3 +301,21 @@ def test_init_bad_input_is_one_line(args, message, tmp_path):
     )
     assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.toml").exists()
+
+
+def test_package_uris_resolve_from_a_configured_package_path(tmp_path):
+    """A copy of the xArm6's URDF away from its meshes: ``package://xarm_description/...``
+    is one line naming ``plant.package_path`` until that names the package's folder."""
+    import pybullet_data
+
+    urdf = Path(pybullet_data.getDataPath()) / "xarm" / "xarm6_robot.urdf"
+    (tmp_path / "arm.urdf").write_text(urdf.read_text())
+    path = _config(tmp_path, 'type = "mujoco"\nurdf = "arm.urdf"', 6, mo=0.3, q0="-0.2")
+    with pytest.raises(ConfigError, match="not found.*plant.package_path"):
+        load_experiment(path)
+    folder = urdf.parent.as_posix()
+    text = path.read_text().replace('urdf = "arm.urdf"', f'urdf = "arm.urdf"\npackage_path = ["{folder}"]')
+    path.write_text(text)
+    plant = make_plant(load_experiment(path)[0].plant, H)
+    assert f"file://{folder}/xarm_description/" in plant.log_metadata()["robot_description"]
+    plant.close()

@@ -28,7 +28,7 @@ from ffotsmc_cli.config.types import (
     resolve_path,
 )
 from ffotsmc_cli.config.robots import ENCODER_COUNTS, ROBOTS, known_robot, rule_defaults
-from ffotsmc_cli.robot_model import JointInfo, ModelError, is_mjcf, read_joints
+from ffotsmc_cli.robot_model import JointInfo, ModelError, is_mjcf, prepared_urdf, read_joints
 
 #: The default robot: KUKA LBR iiwa 14 R820 as shipped with pybullet_data.
 DEFAULT_URDF = "pybullet_data:kuka_iiwa/model.urdf"
@@ -242,6 +242,11 @@ class UrdfArmConfig(_Model):
             joints = read_joints(self.model_path)
         except ModelError as exc:
             raise ValueError(f"{key}: {exc}") from None
+        if not is_mjcf(self.model_path):
+            try:  # every mesh must resolve (package:// URIs included): one line now, not at the run
+                prepared_urdf(self.model_path, None, self.package_path)
+            except ModelError as exc:
+                raise ValueError(f"{key}: {exc}") from None
         by_name = {j.name: j for j in joints}
         robot = known_robot(self.model_path)
         locked_given = self.locked_joints
