@@ -319,3 +319,43 @@ def test_package_uris_resolve_from_a_configured_package_path(tmp_path):
     plant = make_plant(load_experiment(path)[0].plant, H)
     assert f"file://{folder}/xarm_description/" in plant.log_metadata()["robot_description"]
     plant.close()
+
+
+@pytest.mark.parametrize("source", ["urdf", "mjcf"])
+def test_a_revolute_joint_locked_at_an_angle_is_where_that_angle_puts_it(source, tmp_path):
+    """j2 locked at 0.5 rad: the end effector where the 2-joint arm has it at (0.3, 0.5),
+    from the URDF on both engines and from the MJCF model on MuJoCo, and j1's inertia
+    that of the arm with j2 held there."""
+    two_link_urdf(tmp_path / "two.urdf", gripper=True)
+    (tmp_path / "two.xml").write_text(TWO_LINK_MJCF)
+    files = {"urdf": {"urdf": str(tmp_path / "two.urdf")}, "mjcf": {"model": str(tmp_path / "two.xml")}}
+    model = files[source]
+    engines = ["pybullet", "mujoco"] if source == "urdf" else ["mujoco"]
+
+    def plant(engine: str, **plant_keys):  # noqa: ANN202
+        doc = {
+            "name": "t",
+            "plant": {"type": engine, **model, "end_effector_link": "link2", "substeps": 1, **plant_keys},
+            "trajectory": {"type": "constant"},
+            "controller": {"type": "pid", "Mo": 1.0, "Co": 0.0},
+        }
+        return make_plant(parse_experiment(doc).plant, H)
+
+    for engine in engines:
+        both = plant(engine, initial_position=[0.3, 0.5], actuator={"coulomb": 0, "viscous": 0})
+        one = plant(
+            engine,
+            joint_names=["j1"],
+            locked_joints={"j2": 0.5},
+            initial_position=0.3,
+            actuator={"coulomb": 0, "viscous": 0, "rotor_inertia": 0},
+        )
+        ee_one = one.forward_kinematics(np.array([[0.3]]))[0]
+        assert np.allclose(ee_one, both.forward_kinematics(np.array([[0.3, 0.5]]))[0], atol=1e-9)
+        kin = kinematics_from_metadata(one.log_metadata(), one.joint_names)
+        assert np.allclose(kin.end_effector(np.array([0.3])), ee_one, atol=1e-9)
+        # j1's inertia with j2 held at 0.5 is M[0, 0] of the 2-joint arm there (no rotors).
+        m_both = both.mass_matrix(np.array([0.3, 0.5])) - np.diag(both.rotor_inertia)
+        assert np.allclose(one.mass_matrix(np.array([0.3]))[0, 0], m_both[0, 0], rtol=1e-9)
+        both.close()
+        one.close()
