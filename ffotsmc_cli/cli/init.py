@@ -6,6 +6,7 @@ import math
 import os
 import re
 import tempfile
+import textwrap
 from pathlib import Path
 
 import typer
@@ -134,10 +135,13 @@ def init_command(
                 plant.close()
                 mo = [float(mass[j][j]) for j in range(len(joints))]
                 co = list(plant_cfg.actuator.viscous)
+                reason = (
+                    f"Not identified: {why[:300]}; the decentralised excitation PID of `ffotsmc "
+                    "identify` cannot hold this arm (strongly coupled joints). Instead the"
+                )
                 comment = "\n".join(
                     [
-                        f"# Not identified: {why[:300]}; the decentralised excitation PID of",
-                        "# `ffotsmc identify` cannot hold this arm (strongly coupled joints). Instead the",
+                        *(f"# {ln}" for ln in textwrap.wrap(reason, 88)),
                         "# model's own numbers: Mo = the diagonal of M(q) at the task's mean pose",
                         f"# [{', '.join(f'{math.degrees(v):.2f}' for v in pose)}] deg (rotor included),",
                         "# Co = the drive's viscous friction (plant.actuator.viscous).",
