@@ -470,11 +470,11 @@ def _main(
 
 
 def _register_commands() -> None:
-    """Commands that live in modules of their own: identify, emulate, info, replay, export, sweep, tune,
-    reproduce, report."""
-    from ffotsmc_cli.cli import emulate, export, identify, reproduce, sweep, tune, view
+    """Commands that live in modules of their own: identify, init, emulate, info, replay, export,
+    sweep, tune, reproduce, report."""
+    from ffotsmc_cli.cli import emulate, export, identify, init, reproduce, sweep, tune, view
 
-    for module in (identify, emulate, view, export, sweep, tune, reproduce):
+    for module in (identify, init, emulate, view, export, sweep, tune, reproduce):
         module.register(app)
     for command in app.registered_commands:
         _plain_metavars(command.callback)
