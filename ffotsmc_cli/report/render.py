@@ -27,7 +27,8 @@ h1 { font-size: 1.6em; } h2 { font-size: 1.25em; margin-top: 2em; border-bottom:
 pre { background: #f6f6f6; padding: 0.5em; overflow-x: auto; font-size: 0.85em; }
 pre.command { background: #eef3fb; border-left: 3px solid #4a78c2;
   white-space: pre-wrap; word-break: break-all; }
-table { border-collapse: collapse; margin: 0.5em 0 1em 0; font-size: 0.85em; }
+table { border-collapse: collapse; margin: 0.5em 0 1em 0; font-size: 0.85em;
+  display: block; overflow-x: auto; }
 th, td { border: 1px solid #bbb; padding: 0.2em 0.5em; text-align: right; }
 th:first-child, td:first-child { text-align: left; }
 caption { caption-side: top; text-align: left; font-style: italic; padding-bottom: 0.2em; }
