@@ -283,3 +283,19 @@ def test_the_report_opens_in_a_real_browser_without_a_network(interrupted, tmp_p
     )
     data = shot.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+
+
+def test_report_of_a_compare_with_repeats(tmp_path):
+    """The log folder of ``compare --repeats``: the tables ``compare FOLDER`` prints, from the logs."""
+    cli(
+        "compare", "siso/paper-fig3", "--variants", "FFOTSMCSPO,SMCSPO", "--repeats", "2",
+        "--set", "run.duration_s=0.2", "--log-dir", str(tmp_path / "logs"), "--jobs", "1", check_rc=0,
+    )  # fmt: skip
+    (folder,) = (tmp_path / "logs").iterdir()
+    out = tmp_path / "report"
+    cli("report", str(folder), "--out", str(out), check_rc=0)
+    page = check_page(out / "report.html", quick=False)
+    assert page.tables == 1 and page.images == 1
+    md = (out / "report.md").read_text()
+    again = cli("compare", str(folder), "--format", "markdown", check_rc=0).stdout
+    assert table_lines(md) == table_lines(again) and "of 2 repeats" in md

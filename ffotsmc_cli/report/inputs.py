@@ -4,6 +4,9 @@ Inputs, each a path:
 
 * a folder ``ffotsmc reproduce`` wrote (it holds ``sources/manifest.json``): its
   report rendered again into DIR, figures copied;
+* the log folder of a ``compare --repeats`` (``repeat-NNN/`` folders of logs): its
+  tables, what ``ffotsmc compare FOLDER --format markdown`` prints, and the first
+  repeat's table and Fig. 6-style plot;
 * ``.mcap`` logs, or folders of them (a compare's log folder): one section per
   folder, the MAE table of its logs (what ``ffotsmc compare LOGS --format markdown``
   prints) and their Fig. 6-style plot (``compare LOGS --plot``), with the commit,
@@ -84,6 +87,9 @@ def classify(inputs: list[str]) -> list[tuple[str, Path, list[Path]]]:
             if (p / "sources" / "manifest.json").is_file():
                 out.append(("manifest", p, []))
                 continue
+            if sorted(p.glob("repeat-*/*.mcap")):
+                out.append(("repeats", p, []))
+                continue
             logs = sorted(p.glob("*.mcap"))
             if logs:
                 out.append(("logs", p, logs))
@@ -148,6 +154,32 @@ def _logs_section(folder: Path, logs: list[Path], key: str, out: Path) -> Sectio
             continue
         ran.append(f"{p.name}: {end.get('status', '?')}")
     sec.about = "Runs: " + "; ".join(ran) + "." if ran else ""
+    return sec
+
+
+def _repeats_section(folder: Path, key: str, out: Path) -> Section:
+    """A finished ``compare --repeats``: its tables from the logs (``compare FOLDER``), and
+    the first repeat's Fig. 6-style plot."""
+    from ffotsmc_cli.analysis.repeats import render_repeats, tables_from_folder
+    from ffotsmc_cli.logs import LogError
+
+    first = sorted(p for p in folder.glob("repeat-*") if p.is_dir())[0]
+    sec = _logs_section(first, sorted(first.glob("*.mcap")), key, out)
+    sec.title = f"Comparison with repeats, the logs in {folder}"
+    t = time.monotonic()
+    step = Step(command=f"ffotsmc compare {_q(folder)} --format markdown")
+    try:
+        tables, _ = tables_from_folder(folder, ["mae"], band=0.02, cutoff_hz=20.0)
+        text = render_repeats(tables, "markdown", [f"logs: {folder}"], {"band": 0.02, "hf_cutoff_hz": 20.0})
+        blocks = split_output(text)
+        for b in blocks:
+            b.kind = "markdown" if b.kind == "text" else b.kind
+        step.blocks = blocks
+        step.status, step.exit_code = "done", 0
+    except (LogError, OSError, ValueError) as exc:
+        step.blocks, step.status, step.exit_code = [Block("text", f"error: {exc}\n")], "failed", 2
+    step.wall_s = time.monotonic() - t
+    sec.steps = [step, sec.steps[1]]  # the repeats' tables, then the first repeat's plot
     return sec
 
 
@@ -280,6 +312,8 @@ def build(inputs: list[str], out: Path, command: str) -> Report:
             sections, old = _manifest_sections(path, out, used)
             rep.sections += sections
             rep.quick = rep.quick or old.quick
+        elif kind == "repeats":
+            rep.sections.append(_repeats_section(path, _key(path, used), out))
         elif kind == "logs":
             rep.sections.append(_logs_section(path, logs, _key(path, used), out))
         elif kind == "sweep":
