@@ -151,3 +151,17 @@ def test_unknown_plant_type_is_one_line_exit_2(tmp_path: Path) -> None:
     cfg.write_text(CONFIG.format(type="pendulums:Pendulums", limit=-1.0))
     proc = ffotsmc("validate", str(cfg), pythonpath=[PLUGINS], cwd=tmp_path)
     assert proc.returncode == 2 and "plant.torque_limit" in proc.stderr, proc.stderr
+
+
+def test_repeats_need_a_plant_that_declares_its_start(tmp_path: Path) -> None:
+    """``compare --repeats`` varies the start through ``Plant.start_position``; a plug-in
+    plant that does not declare one is refused in one line before any run."""
+    cfg = tmp_path / "pendulums.toml"
+    cfg.write_text(CONFIG.format(type="pendulums:Pendulums", limit=50.0))
+    out = tmp_path / "logs"
+    proc = ffotsmc(
+        "compare", str(cfg), "--repeats", "3", "--log-dir", str(out), pythonpath=[PLUGINS], cwd=tmp_path
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert "declares no start position to vary (Plant.start_position)" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and not out.exists()
