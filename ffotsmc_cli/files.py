@@ -24,6 +24,9 @@ def open_regular(
     """The opened regular file (binary, read) and its size; ``error(message)`` is
     raised with one line naming ``path`` and the ``what`` file otherwise."""
     not_regular = f"{path}: not a regular file (a device, FIFO or socket), not a {what} file"
+    problem = path_problem(path)
+    if problem is not None:
+        raise error(f"{shown_path(path)}: no {what} file can have this name: {problem}")
     try:
         st = os.stat(path)
     except FileNotFoundError:
@@ -44,3 +47,32 @@ def open_regular(
         fh.close()
         raise error(not_regular)
     return fh, st.st_size
+
+
+#: Longest name of one path component, and of a whole path, that Linux file systems
+#: take (NAME_MAX, PATH_MAX); a longer one fails every call with ENAMETOOLONG.
+NAME_MAX = 255
+PATH_MAX = 4096
+
+
+def shown_path(path: str | os.PathLike[str], limit: int = 80) -> str:
+    """A path for a one-line message: at most ``limit`` characters, no NUL byte."""
+    text = os.fspath(path).replace("\0", "\\0")
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def path_problem(path: str | os.PathLike[str]) -> str | None:
+    """Why ``path`` cannot name a file on any file system (a NUL byte, a component
+    longer than NAME_MAX bytes, the whole longer than PATH_MAX), or None. Checked
+    before a command starts, so such a name is one line, not an error mid-run."""
+    text = os.fspath(path)
+    if "\0" in text:
+        return "the path holds a NUL byte"
+    raw = os.fsencode(text)
+    if len(raw) >= PATH_MAX:
+        return f"the path is {len(raw)} bytes long; at most {PATH_MAX - 1} are possible"
+    longest = max(raw.split(b"/"), key=len)
+    if len(longest) > NAME_MAX:
+        shown = longest[:24].decode(errors="replace")
+        return f"a file name of {len(longest)} bytes ({shown}...); at most {NAME_MAX} are possible"
+    return None

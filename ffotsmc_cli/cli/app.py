@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 
 from ffotsmc_cli import __version__
-from ffotsmc_cli.cli.common import EXIT_BAD_INPUT, EXIT_RUN_FAILED, SET_HELP
+from ffotsmc_cli.cli.common import EXIT_BAD_INPUT, EXIT_RUN_FAILED, SET_HELP, OneLineGroup, checked_paths
 from ffotsmc_cli.cli.common import fail as _fail
 from ffotsmc_cli.cli.common import load as _load
 from ffotsmc_cli.cli.common import with_path as _with_path
@@ -16,6 +16,7 @@ from ffotsmc_cli.cli import view as _view
 
 app = typer.Typer(
     name="ffotsmc",
+    cls=OneLineGroup,
     help="Run, log and compare the paper's SPO sliding-mode controllers at 2 ms.",
     no_args_is_help=True,
     add_completion=False,
@@ -448,8 +449,32 @@ def _register_commands() -> None:
 
     for module in (identify, emulate, view, export, sweep, tune):
         module.register(app)
-    for command in app.registered_commands:
+    commands = list(app.registered_commands)
+    for group in app.registered_groups:
+        commands += group.typer_instance.registered_commands
+    for command in commands:
         _plain_metavars(command.callback)
+        if command.short_help is None and command.callback.__doc__:
+            command.short_help = _summary(command.callback.__doc__)
+        command.callback = checked_paths(command.callback)
+
+
+#: Words ending in a full stop that end no sentence ("MAE table (eq. (37))").
+_ABBREVIATIONS = ("eq.", "eqs.", "e.g.", "i.e.", "cf.", "vs.", "(eq.", "(eqs.", "(e.g.", "(i.e.")
+
+
+def _summary(doc: str, limit: int = 60) -> str:
+    """A command's line in ``ffotsmc --help``: its first sentence, cut at a word with
+    "..." if longer than ``limit`` (click cuts at the first full stop, "eq." too)."""
+    words = doc.strip().split("\n\n", 1)[0].split()
+    for i, word in enumerate(words):
+        if word.endswith(".") and word.lower() not in _ABBREVIATIONS:
+            words = words[: i + 1]
+            break
+    text = " ".join(words)
+    if len(text) <= limit:
+        return text
+    return text[: limit - 3].rsplit(" ", 1)[0].rstrip(",;:(") + "..."
 
 
 #: How a value reads in help, by the parameter's annotation (typer's default is <str>).

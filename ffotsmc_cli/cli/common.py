@@ -2,13 +2,28 @@
 
 from __future__ import annotations
 
+import errno
+import functools
+import inspect
 import logging
 import os
 import stat
+import sys
 import warnings
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import typer
+from typer.core import TyperGroup
+from typer.models import ArgumentInfo, OptionInfo
+
+from ffotsmc_cli.files import path_problem, shown_path
+
+try:  # typer vendors click since 0.2x; the exceptions are those of its own copy
+    from typer._click import exceptions as click_exceptions
+except ImportError:  # pragma: no cover - an older typer on the real click
+    from click import exceptions as click_exceptions
 
 # numpy's floating-point RuntimeWarnings (overflow, invalid value, divide by zero) on
 # a diverged or crafted log's inf and NaN: the commands show such values as "failed"
@@ -96,3 +111,62 @@ def write_out(path: Path, text: str, option: str, force: bool) -> None:
         if not stat.S_ISREG(os.fstat(fd).st_mode):
             raise fail(f"{option}: {path} is not a regular file (a device, FIFO or socket)")
         fh.write(text)
+
+
+class OneLineGroup(TyperGroup):
+    """The app's group: a usage error (an unknown option, a missing argument, a value
+    out of its range) is one line, ``error: ...; see 'ffotsmc CMD -h'``, exit 2,
+    instead of click's Usage, Try and Error lines."""
+
+    def main(self, *args: Any, standalone_mode: bool = True, **kwargs: Any) -> Any:  # noqa: D102
+        if not standalone_mode:
+            return super().main(*args, standalone_mode=False, **kwargs)
+        try:
+            rv = super().main(*args, standalone_mode=False, **kwargs)
+        except click_exceptions.NoArgsIsHelpError as exc:  # no arguments: the help itself
+            exc.show()
+            sys.exit(exc.exit_code)
+        except click_exceptions.UsageError as exc:
+            message = " ".join(exc.format_message().split()).rstrip(".")
+            hint = f"; see '{exc.ctx.command_path} -h'" if exc.ctx is not None else ""
+            typer.echo(f"error: {message}{hint}", err=True)
+            sys.exit(EXIT_BAD_INPUT)
+        except click_exceptions.ClickException as exc:
+            typer.echo(f"error: {' '.join(exc.format_message().split())}", err=True)
+            sys.exit(exc.exit_code)
+        except typer.Abort:
+            typer.echo("interrupted", err=True)
+            sys.exit(EXIT_INTERRUPTED)
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def _option_name(name: str, info: Any) -> str:
+    if isinstance(info, ArgumentInfo):
+        return name.upper()
+    decls = [d for d in (getattr(info, "param_decls", None) or ()) if d.startswith("--")]
+    return decls[0] if decls else "--" + name.replace("_", "-")
+
+
+def checked_paths(callback: Callable[..., Any]) -> Callable[..., Any]:
+    """``callback`` (a command) that first checks every path it was given: a name no
+    file system can hold (a NUL byte, a component over 255 bytes) is one line and
+    exit 2 before any work starts. A name too long found later (a file a config
+    names, joined to its folder) is one line and exit 2 too, not an internal error."""
+    sig = inspect.signature(callback)
+
+    @functools.wraps(callback)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        for name, value in sig.bind_partial(*args, **kwargs).arguments.items():
+            for v in value if isinstance(value, (list, tuple)) else (value,):
+                problem = path_problem(v) if isinstance(v, Path) else None
+                if problem is not None:
+                    option = _option_name(name, sig.parameters[name].default)
+                    raise fail(f"{option}: {shown_path(v)}: {problem}")
+        try:
+            return callback(*args, **kwargs)
+        except OSError as exc:
+            if exc.errno != errno.ENAMETOOLONG:
+                raise
+            raise fail(f"{shown_path(exc.filename or '')}: file name too long for the file system") from None
+
+    return wrapper

@@ -84,8 +84,12 @@ def register(app: typer.Typer) -> None:
             "--spawn/--no-spawn",
             help="Open the native viewer (default: when no other sink is chosen and there is a display).",
         ),
-        web_port: int = typer.Option(9090, "--web-port", help="--serve: HTTP port of the web viewer."),
-        grpc_port: int = typer.Option(9876, "--grpc-port", help="--serve/spawn: gRPC port of the viewer."),
+        web_port: int = typer.Option(
+            9090, "--web-port", min=1, max=65535, help="--serve: HTTP port of the web viewer."
+        ),
+        grpc_port: int = typer.Option(
+            9876, "--grpc-port", min=1, max=65535, help="--serve/spawn: gRPC port of the viewer."
+        ),
     ) -> None:
         """Show a run in Rerun: the arm in 3D, x vs x_d, e, s, psi_hat, tau per joint, loop timing."""
         from ffotsmc_cli.viewer.replay import LocalWebServer, ReplayError, has_display, replay as do_replay
@@ -168,9 +172,30 @@ LIVE_RATE = typer.Option(50.0, "--view-rate", help="Live view: ticks sent per se
 LIVE_FOXGLOVE = typer.Option(
     False, "--foxglove", help="Watch live in Foxglove: a WebSocket server on 127.0.0.1 (run only)."
 )
-LIVE_FOXGLOVE_PORT = typer.Option(8765, "--foxglove-port", help="--foxglove: port of the WebSocket server.")
-LIVE_GRPC_PORT = typer.Option(9876, "--grpc-port", help="--serve/--spawn: gRPC port of the viewer.")
-LIVE_WEB_PORT = typer.Option(9090, "--web-port", help="--serve: HTTP port of the web viewer.")
+# Ports from 1 to 65535: 0 would let the system choose one that nobody is told.
+LIVE_FOXGLOVE_PORT = typer.Option(
+    8765, "--foxglove-port", min=1, max=65535, help="--foxglove: port of the WebSocket server."
+)
+LIVE_GRPC_PORT = typer.Option(
+    9876, "--grpc-port", min=1, max=65535, help="--serve/--spawn: gRPC port of the viewer."
+)
+LIVE_WEB_PORT = typer.Option(9090, "--web-port", min=1, max=65535, help="--serve: HTTP port of the web viewer.")
+
+
+def check_bindable(port: int, option: str) -> None:
+    """One line and exit 2 unless a server can listen on 127.0.0.1:``port`` now (in
+    use, or refused by the system), so that no run starts for a view that cannot open."""
+    import socket
+
+    with socket.socket() as s:
+        if s.connect_ex(("127.0.0.1", port)) == 0:
+            raise _fail(f"{option}: port {port} on 127.0.0.1 is already in use")
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError as exc:
+            raise _fail(f"{option}: cannot listen on port {port} of 127.0.0.1: {exc.strerror or exc}") from None
 
 
 class LiveSetup:
@@ -231,11 +256,10 @@ def live_setup(
     if not (spawn or connect is not None or serve or save is not None or foxglove):
         return LiveSetup(None, None)
     if foxglove:
-        import socket
-
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", foxglove_port)) == 0:
-                raise _fail(f"--foxglove-port: port {foxglove_port} on 127.0.0.1 is already in use")
+        check_bindable(foxglove_port, "--foxglove-port")
+    if serve:
+        check_bindable(grpc_port, "--grpc-port")
+        check_bindable(web_port, "--web-port")
     if save is not None and save.suffix != ".rrd":
         raise _fail(f"--save: expected a .rrd file name, got {save}")
     if not rate_hz > 0:

@@ -52,7 +52,11 @@ def resolve_config(name_or_path: str | None) -> Path:
     """A path if it exists, else a built-in config's name (with or without .toml)."""
     if name_or_path is None:
         name_or_path = DEFAULT_CONFIG
+    from ffotsmc_cli.files import path_problem
+
     p = Path(name_or_path)
+    if path_problem(p) is not None:
+        return p  # the loader says why no file can have this name
     if p.exists():
         return p
     configs = builtin_configs() | builtin_sweeps()

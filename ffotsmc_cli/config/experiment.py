@@ -349,11 +349,23 @@ class LogConfig(_Model):
     dir: str = "logs"
     chunk_size_bytes: int = Field(256 * 1024, ge=4096, le=64 * 1024 * 1024)
 
+    @field_validator("dir")
+    @classmethod
+    def _dir_name(cls, v: str) -> str:
+        from ffotsmc_cli.files import path_problem
+
+        problem = path_problem(v)
+        if problem is not None:
+            raise ValueError(problem)
+        return v
+
 
 class Experiment(_Model):
     """A whole experiment file."""
 
-    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9._-]+$")
+    # At most 128 characters: the log's file name adds a time stamp to it, and file
+    # systems take names of at most 255 bytes.
+    name: str = Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9._-]+$")
     description: str = ""
     run: RunConfig = Field(default_factory=RunConfig)
     plant: PlantConfig

@@ -62,11 +62,23 @@ def _toml_value(v: Any) -> str:
 def parse_value(text: str) -> Any:
     """A TOML value, or a bare word as a string; ConfigError otherwise."""
     try:
-        return tomllib.loads(f"v = {text}")["v"]
+        doc = tomllib.loads(f"v = {text}")
     except tomllib.TOMLDecodeError:
         if _BARE_WORD.match(text.strip()):
             return text.strip()
-        raise ConfigError(f"not a TOML value: {text!r} (strings with spaces need quotes)") from None
+        raise ConfigError(f"not a TOML value: {_short(text)} (strings with spaces need quotes)") from None
+    except RecursionError:
+        raise ConfigError("not a TOML value: arrays or tables nested too deep") from None
+    except ValueError as exc:  # an integer beyond Python's 4300-digit limit
+        raise ConfigError(f"not a TOML value: {exc}") from None
+    if len(doc) != 1:  # "5\nx = 1": a second key after a line break would be dropped
+        raise ConfigError(f"not one TOML value: {_short(text)} (a line break starts another key)")
+    return doc["v"]
+
+
+def _short(text: str, limit: int = 60) -> str:
+    shown = repr(text)
+    return shown if len(shown) <= limit else shown[: limit - 4] + "...'"
 
 
 def check_key(key: str) -> str:
@@ -80,7 +92,7 @@ def check_key(key: str) -> str:
 def parse_override(spec: str) -> Override:
     """``KEY=VALUE``, ``KEY*=FACTOR`` or ``KEY+=OFFSET`` -> :class:`Override` (one-line ConfigError)."""
     if "=" not in spec:
-        raise ConfigError(f"--set {spec!r}: expected KEY=VALUE (e.g. controller.lambda1=5)")
+        raise ConfigError(f"--set {_short(spec)}: expected KEY=VALUE (e.g. controller.lambda1=5)")
     key, value = spec.split("=", 1)
     op = "="
     if key.endswith(("*", "+")):
@@ -89,7 +101,7 @@ def parse_override(spec: str) -> Override:
     try:
         check_key(key)
     except ConfigError as exc:
-        raise ConfigError(f"--set {spec!r}: {exc}") from None
+        raise ConfigError(f"--set {_short(spec)}: {exc}") from None
     try:
         v = parse_value(value)
     except ConfigError as exc:

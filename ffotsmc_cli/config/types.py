@@ -74,6 +74,11 @@ BUILTIN = "builtin:"
 def resolve_path(value: str, info: ValidationInfo) -> str:
     """A path from a config, made absolute relative to the config file's folder;
     ``builtin:<rel>`` names a file of the installed data (``configs/``, ``trajectories/``)."""
+    from ffotsmc_cli.files import path_problem
+
+    problem = path_problem(value)
+    if problem is not None:
+        raise ValueError(problem)
     if value.startswith(BUILTIN):
         from ffotsmc_cli.config.builtin import data_root
 

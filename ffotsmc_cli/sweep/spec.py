@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, field_validator, model_validator
 
 from ffotsmc_cli.config.overrides import Override, check_key
 from ffotsmc_cli.config.types import ConfigError
@@ -89,23 +89,29 @@ class GridAxis(_Axis):
     values: list[Any] = Field(min_length=1)
 
 
+#: A number, never a boolean (``low = true`` is no bound).
+Number = Annotated[float, Strict()]
+
+
 class UniformAxis(_Axis):
     distribution: Literal["uniform"]
-    low: float
-    high: float
+    low: Number
+    high: Number
     seed: int | None = Field(None, ge=0)
 
     @model_validator(mode="after")
     def _order(self) -> UniformAxis:
         if not self.low < self.high:
             raise ValueError(f"low must be below high, given low = {self.low}, high = {self.high}")
+        if not math.isfinite(self.high - self.low):  # numpy cannot draw from it
+            raise ValueError(f"high - low overflows, given low = {self.low}, high = {self.high}")
         return self
 
 
 class NormalAxis(_Axis):
     distribution: Literal["normal"]
-    mean: float
-    std: float = Field(gt=0)
+    mean: Number
+    std: Number = Field(gt=0)
     seed: int | None = Field(None, ge=0)
 
 
@@ -113,8 +119,8 @@ class LognormalAxis(_Axis):
     """exp(N(mean, sigma^2)), as numpy's ``lognormal(mean, sigma)``: the median is exp(mean)."""
 
     distribution: Literal["lognormal"]
-    mean: float
-    sigma: float = Field(gt=0)
+    mean: Number
+    sigma: Number = Field(gt=0)
     seed: int | None = Field(None, ge=0)
 
 

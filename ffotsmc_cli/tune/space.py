@@ -23,6 +23,7 @@ low <= 0 is one :class:`ConfigError` line.
 from __future__ import annotations
 
 from collections.abc import Sequence
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -62,7 +63,8 @@ class Param:
 
 
 class _Entry(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=False)
+    # Strict: ``low = true`` is no bound (an integer is still a float).
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
 
     low: float
     high: float
@@ -94,6 +96,8 @@ def parse_space(table: Any, source: str) -> list[Param]:
             raise ConfigError(f"{where}.{field}: {msg}") from None
         if not e.low < e.high:
             raise ConfigError(f"{where}: low must be below high, given low = {e.low:g}, high = {e.high:g}")
+        if not math.isfinite(e.high - e.low):
+            raise ConfigError(f"{where}: high - low overflows, given low = {e.low:g}, high = {e.high:g}")
         if e.log and e.low <= 0:
             raise ConfigError(f"{where}: a log range needs low > 0, given low = {e.low:g}")
         params.append(Param(key, e.low, e.high, e.log, e.scale))

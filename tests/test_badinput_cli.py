@@ -1,0 +1,132 @@
+"""Bad input through the real command line: one line on stderr and exit 2, found
+before any work starts; and the rough edges of a first session (help, variants).
+
+Grouped by kind: input that used to end in an internal error (file names too long,
+nested or huge ``--set`` values, ports, sweep axes, unwritable outputs); bad input
+found only after the work ran; click's usage errors, which printed three lines;
+and what a new user sees (``--help`` summaries, the variants a config offers).
+"""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from conftest import PAPER_FIG3, cli, write_config
+from ffotsmc_cli.cli import app
+
+runner = CliRunner()
+FIG3 = str(PAPER_FIG3)
+LONG = "a" * 300
+
+
+def one_line(args: list[str]) -> str:
+    """The single stderr line of a command that must refuse its input with exit 2."""
+    res = runner.invoke(app, args)
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert res.exit_code == 2, res.output
+    assert len(lines) == 1 and lines[0].startswith("error: "), res.output
+    assert "internal error" not in res.output and "Traceback" not in res.output, res.output
+    return lines[0]
+
+
+# -- usage errors: one line, not click's Usage / Try / Error --------------------------
+
+
+@pytest.mark.parametrize(
+    ("args", "words"),
+    [
+        (["run", FIG3, "--bogus"], "No such option: --bogus"),
+        (["compare"], "Missing argument 'INPUTS'"),
+        (["compare", FIG3, "--jobs", "0"], "'--jobs'"),
+        (["sweep", "run", "--bogus"], "No such option: --bogus"),
+        (["run", FIG3, "--foxglove-port", "0"], "'--foxglove-port'"),
+        (["run", FIG3, "--web-port", "70000"], "'--web-port'"),
+        (["run", FIG3, "--grpc-port", "-5"], "'--grpc-port'"),
+    ],
+)
+def test_usage_errors_are_one_line(args, words):
+    line = one_line(args)
+    assert words in line and "-h'" in line, line
+
+
+def test_usage_error_in_a_new_process():
+    proc = cli("compare", FIG3, "--jobs", "0")
+    assert proc.returncode == 2 and proc.stdout == "", proc
+    assert len(proc.stderr.splitlines()) == 1 and proc.stderr.startswith("error: "), proc.stderr
+
+
+# -- internal errors that were the input's fault -------------------------------------
+
+
+def test_file_names_too_long(tmp_path):
+    assert "no config file can have this name" in one_line(["validate", str(tmp_path / f"{LONG}.toml")])
+    line = one_line(["run", FIG3, "-q", "--log", str(tmp_path / f"{LONG}.mcap")])
+    assert line.startswith("error: --log: ") and "at most 255" in line
+    bad = write_config(tmp_path, PAPER_FIG3.read_text().replace(
+        '[trajectory]\ntype = "constant"\nposition = 0.0',
+        f'[trajectory]\ntype = "csv"\nfile = "{LONG}.csv"',
+    ))
+    assert "trajectory" in one_line(["validate", str(bad)])
+    assert "at most 128 characters" in one_line(["validate", FIG3, "--set", f"name={'n' * 300}"])
+
+
+def test_nul_byte_in_log_dir_is_refused_by_validate():
+    assert "log.dir: the path holds a NUL byte" in one_line(["validate", FIG3, "--set", 'log.dir="a\\u0000b"'])
+
+
+@pytest.mark.parametrize(
+    ("value", "words"),
+    [
+        ("[" * 5000 + "]" * 5000, "nested too deep"),
+        ("9" * 5000, "4300 digits"),
+        ("5\ncontroller.k1=3", "a line break starts another key"),
+    ],
+)
+def test_set_values(value, words):
+    assert words in one_line(["validate", FIG3, "--set", f"controller.eta={value}"])
+
+
+def test_unbindable_port_is_refused_before_the_run():
+    with socket.socket() as held:  # bound, not listening: nobody else can listen there
+        held.bind(("127.0.0.1", 0))
+        port = held.getsockname()[1]
+        line = one_line(["run", FIG3, "-q", "--foxglove", "--foxglove-port", str(port)])
+    assert line.startswith(f"error: --foxglove-port: cannot listen on port {port}"), line
+
+
+SWEEP = """[sweep]
+name = "s"
+base = "{base}"
+variants = "FFOTSMCSPO"
+{samples}
+[set]
+"run.duration_s" = 0.05
+[[axis]]
+key = "plant.m"
+{axis}
+"""
+
+
+@pytest.mark.parametrize(
+    ("axis", "words"),
+    [
+        ('distribution = "uniform"\nlow = -1e308\nhigh = 1e308', "high - low overflows"),
+        ('distribution = "uniform"\nlow = true\nhigh = 2.0', "axis[0].low: Input should be a valid number"),
+        ("values = [{a = 1}, 2.0]", "plant.m: Input should be a valid number"),
+    ],
+)
+def test_sweep_axes(tmp_path, axis, words):
+    samples = "samples = 2" if "distribution" in axis else ""
+    sweep = write_config(tmp_path, SWEEP.format(base=FIG3, axis=axis, samples=samples), "sweep.toml")
+    assert words in one_line(["sweep", "run", str(sweep), "--out", str(tmp_path / "r.sqlite")])
+    assert not (tmp_path / "r.sqlite").exists()
+
+
+def test_tune_space_bound_is_no_boolean(tmp_path):
+    space = write_config(tmp_path, '[tune.space]\n"controller.eta" = { low = true, high = 2 }\n', "space.toml")
+    line = one_line(["tune", FIG3, "--space", str(space), "--trials", "1", "--out", str(tmp_path / "t.toml")])
+    assert "low: Input should be a valid number" in line
