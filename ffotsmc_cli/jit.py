@@ -187,12 +187,47 @@ def warm_up_with(fn: Callable[[], None]) -> Callable[[], None]:
     return fn
 
 
+_compile_noted = threading.Event()
+
+
+def _compile_note() -> None:
+    if not _compile_noted.is_set():
+        _compile_noted.set()
+        sys.stderr.write(
+            "note: compiling the loop's kernels (once after an install or an update; cached for later runs)\n"
+        )
+        sys.stderr.flush()
+
+
+def _compile_listener() -> Any:
+    """A numba event listener that says once, when a kernel is compiled (numba's
+    ``numba:compile`` event: a real compile, never a load from the cache)."""
+    from numba.core import event
+
+    class _Note(event.Listener):
+        def on_start(self, event: Any) -> None:  # noqa: ARG002
+            _compile_note()
+
+        def on_end(self, event: Any) -> None:
+            pass
+
+    return event.install_listener("numba:compile", _Note())
+
+
 def warm_up() -> None:
-    """Compile or load every kernel of the modules imported so far (each once per process)."""
-    for fn in _WARM_UPS:
-        if fn not in _warm:
+    """Compile or load every kernel of the modules imported so far (each once per process).
+    A compile (some 10 s the first time after an install) says so on stderr, once."""
+    todo = [fn for fn in _WARM_UPS if fn not in _warm]
+    if not todo:
+        return
+    with _compile_listener() if _jit_enabled() else contextlib.nullcontext():
+        for fn in todo:
             fn()
             _warm.add(fn)
+
+
+def _jit_enabled() -> bool:
+    return os.environ.get("NUMBA_DISABLE_JIT", "0") in ("", "0")
 
 
 @kernel

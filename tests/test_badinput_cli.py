@@ -130,3 +130,22 @@ def test_tune_space_bound_is_no_boolean(tmp_path):
     space = write_config(tmp_path, '[tune.space]\n"controller.eta" = { low = true, high = 2 }\n', "space.toml")
     line = one_line(["tune", FIG3, "--space", str(space), "--trials", "1", "--out", str(tmp_path / "t.toml")])
     assert "low: Input should be a valid number" in line
+
+
+def test_validate_and_run_agree_on_the_samples_a_run_can_hold(tmp_path):
+    """Bounded per joint (the reference a run holds), before anything is sampled: the
+    7-joint arm at 10 us used to end validate in a MemoryError."""
+    for command in (["validate", "can/emulated-iiwa"], ["run", "can/emulated-iiwa", "-q"]):
+        line = one_line([*command, "--set", "run.sample_time_s=1e-5"])
+        assert line.endswith("at most 1e+07 joint-samples of 7 joints (1.429e+06 samples)"), line
+
+
+def test_validate_checks_a_long_reference_in_pieces(tmp_path):
+    """A limit crossed late in a long run is found at its own time (the reference is
+    checked in pieces of 65,536 samples, never held whole)."""
+    text = PAPER_FIG3.read_text().replace(
+        '[trajectory]\ntype = "constant"\nposition = 0.0',
+        '[trajectory]\ntype = "sine"\namplitude = 0.1\nfrequency_hz = 0.001\n[limits]\nposition_max = 0.09',
+    ).replace("duration_s = 5.0", "duration_s = 400.0")
+    line = one_line(["validate", str(write_config(tmp_path, text))])
+    assert "position" in line and "at t = 178." in line, line

@@ -389,7 +389,7 @@ def validate(
     except ConfigError as exc:
         raise _fail(str(exc)) from None
     from ffotsmc_cli.run.controllers import make_controller, own_label
-    from ffotsmc_cli.run.setup import make_trajectory, planned_samples, sample_reference
+    from ffotsmc_cli.run.setup import make_trajectory, planned_samples, reference_chunks
 
     bad = 0
     for c in configs:
@@ -400,7 +400,7 @@ def validate(
             make_controller(exp)
             # Every sample against [limits], the plant's joint limits and a wall-clock arm's safety.
             h = exp.run.sample_time_s
-            validate_reference(exp, *sample_reference(traj, planned_samples(exp, traj), h))
+            validate_reference(exp, reference_chunks(traj, planned_samples(exp, traj), h))
         except ConfigError as exc:
             typer.echo(f"error: {_with_path(path, exc)}", err=True)
             bad += 1

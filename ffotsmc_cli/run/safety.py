@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import time
 from contextlib import suppress
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -28,13 +28,14 @@ from ffotsmc_cli.plants.base import WallClockPlant
 
 
 def check_reference(
-    plant: Any, ref_x: np.ndarray, ref_v: np.ndarray, h: float, label: str = "trajectory"
+    plant: Any, ref_x: np.ndarray, ref_v: np.ndarray, h: float, label: str = "trajectory", k0: int = 0
 ) -> None:
     """Every sample of the reference inside ``[plant.safety]``, before the arm moves.
 
     x_d within [position_min, position_max] and |xdot_d| strictly below
     velocity_limit, per joint and sample; otherwise a one-line ConfigError naming
-    the joint, the first offending sample's time and value, and the limit.
+    the joint, the first offending sample's time and value, and the limit. ``k0``:
+    the index of the first sample given (a reference checked in pieces).
     """
     s = plant.safety
     names = plant.joint_names
@@ -45,7 +46,7 @@ def check_reference(
     if bad.any():
         k, j = (int(i) for i in np.argwhere(bad)[0])
         raise C.ConfigError(
-            f"{label}: {names[j]} is at {ref_x[k, j]:.6g} rad at t = {k * h:.3f} s, outside "
+            f"{label}: {names[j]} is at {ref_x[k, j]:.6g} rad at t = {(k0 + k) * h:.3f} s, outside "
             f"plant.safety.position_min/position_max[{j}] = [{pmin[j]:g}, {pmax[j]:g}]; "
             "the run would stop there"
         )
@@ -53,7 +54,7 @@ def check_reference(
     if bad.any():
         k, j = (int(i) for i in np.argwhere(bad)[0])
         raise C.ConfigError(
-            f"{label}: {names[j]} moves at {ref_v[k, j]:.6g} rad/s at t = {k * h:.3f} s, not below "
+            f"{label}: {names[j]} moves at {ref_v[k, j]:.6g} rad/s at t = {(k0 + k) * h:.3f} s, not below "
             f"plant.safety.velocity_limit[{j}] = {vl[j]:g} rad/s; the run would stop there"
         )
 
@@ -203,10 +204,11 @@ def run_limits(exp: C.Experiment, plant: Any = None) -> RunLimits:
 
 
 def check_reference_limits(
-    limits: RunLimits, ref_x: np.ndarray, ref_v: np.ndarray, ref_a: np.ndarray, h: float
+    limits: RunLimits, ref_x: np.ndarray, ref_v: np.ndarray, ref_a: np.ndarray, h: float, k0: int = 0
 ) -> None:
     """Every sample of the reference x_d, xdot_d, xddot_d inside ``limits``, or one
-    ConfigError line naming the joint, the first offending sample and the limit."""
+    ConfigError line naming the joint, the first offending sample and the limit
+    (``k0``: the index of the first sample given)."""
     names = limits.names
     checks = (
         ("position", ref_x, ~((ref_x >= limits.position_min) & (ref_x <= limits.position_max)), None),
@@ -224,28 +226,37 @@ def check_reference_limits(
             else:
                 bound = f"beyond {key}[{j}] = {getattr(limits, what + '_max')[j]:g}"
             raise C.ConfigError(
-                f"trajectory: {names[j]} {what} {ref[k, j]:.6g} at t = {k * h:.3f} s is {bound}"
+                f"trajectory: {names[j]} {what} {ref[k, j]:.6g} at t = {(k0 + k) * h:.3f} s is {bound}"
             )
 
 
-def validate_reference(exp: C.Experiment, ref_x: np.ndarray, ref_v: np.ndarray, ref_a: np.ndarray) -> None:
+def validate_reference(exp: C.Experiment, chunks: Iterable[tuple[int, np.ndarray, np.ndarray, np.ndarray]]) -> None:
     """What ``validate`` checks of the sampled reference: the checks :func:`prepare`
-    makes before a run. A lock-step plant is built (and closed) for its joint
-    limits; a wall-clock plant's bus is never opened (``[plant.safety]`` instead)."""
+    makes before a run. ``chunks``: (index of the first sample, x_d, xdot_d, xddot_d)
+    in pieces, so that checking a long run never holds all of it. A lock-step plant
+    is built (and closed) for its joint limits; a wall-clock plant's bus is never
+    opened (``[plant.safety]`` instead)."""
     from ffotsmc_cli.plants.base import make_plant, plant_class
 
     h = exp.run.sample_time_s
     if plant_class(exp.plant.type).clock == "wall":
-        check_reference(exp.plant, ref_x, ref_v, h)
-        check_reference_limits(run_limits(exp), ref_x, ref_v, ref_a, h)
+        limits = run_limits(exp)
+        for k0, ref_x, ref_v, ref_a in chunks:
+            check_reference(exp.plant, ref_x, ref_v, h, k0=k0)
+            check_reference_limits(limits, ref_x, ref_v, ref_a, h, k0)
         return
-    check_reference_limits(run_limits(exp), ref_x, ref_v, ref_a, h)
-    plant = make_plant(exp.plant, h)
+    plant, own = None, run_limits(exp)
     try:
-        plant.connect()
-        check_reference_limits(run_limits(exp, plant), ref_x, ref_v, ref_a, h)
+        for k0, ref_x, ref_v, ref_a in chunks:
+            check_reference_limits(own, ref_x, ref_v, ref_a, h, k0)
+            if plant is None:
+                plant = make_plant(exp.plant, h)
+                plant.connect()
+                limits = run_limits(exp, plant)
+            check_reference_limits(limits, ref_x, ref_v, ref_a, h, k0)
     finally:
-        plant.close()
+        if plant is not None:
+            plant.close()
 
 
 @dataclass

@@ -92,13 +92,37 @@ MAX_SAMPLES = 10_000_000
 
 
 def planned_samples(exp: C.Experiment, trajectory: Trajectory) -> int:
-    """Samples of the run; more than :data:`MAX_SAMPLES` is a ConfigError (before any is sampled)."""
-    d, h = duration_s(exp, trajectory), exp.run.sample_time_s
-    if not d / h <= MAX_SAMPLES:
+    """Samples of the run; more than :data:`MAX_SAMPLES` per joint (the reference a run
+    holds: three signals of 8 bytes per sample and joint, 240 MB at the bound) is a
+    ConfigError before any is sampled. ``validate`` and ``run`` ask the same."""
+    d, h, n = duration_s(exp, trajectory), exp.run.sample_time_s, exp.n_joints
+    if not d / h <= MAX_SAMPLES / n:
+        per = "" if n == 1 else f" of {n} joints ({MAX_SAMPLES / n:.4g} samples)"
         raise C.ConfigError(
             f"run: {d:g} s at sample_time_s = {h:g} s is {d / h:.4g} samples; at most {MAX_SAMPLES:.0e}"
+            + (f" joint-samples{per}" if per else "")
         )
     return round(d / h)
+
+
+#: Samples of the reference that ``validate`` holds at once.
+CHUNK_SAMPLES = 65_536
+
+
+def reference_chunks(traj: Trajectory, samples: int, h: float, chunk: int = CHUNK_SAMPLES):  # noqa: ANN201
+    """(k0, x_d, xdot_d, xddot_d) for the samples k0 <= k < k0 + chunk, in order, up to
+    ``samples``: the reference of :func:`sample_reference` in pieces of bounded size."""
+    for k0 in range(0, samples, chunk):
+        n = min(chunk, samples - k0)
+        many = getattr(traj, "sample_many", None)
+        if many is not None:
+            out = many((k0 + np.arange(n)) * h)
+            yield k0, out[0], out[1], out[2]
+            continue
+        out = np.empty((3, n, traj.n_joints))
+        for k in range(n):
+            out[0, k], out[1, k], out[2, k] = traj.sample((k0 + k) * h)
+        yield k0, out[0], out[1], out[2]
 
 
 def sample_reference(traj: Trajectory, samples: int, h: float) -> tuple[NDArray, NDArray, NDArray]:
