@@ -76,3 +76,29 @@ def path_problem(path: str | os.PathLike[str]) -> str | None:
         shown = longest[:24].decode(errors="replace")
         return f"a file name of {len(longest)} bytes ({shown}...); at most {NAME_MAX} are possible"
     return None
+
+
+def folder_problem(folder: str | os.PathLike[str]) -> str | None:
+    """Why nothing could be written in ``folder`` (or in the folders that would be made
+    for it), or None: asked before a command's work, so that an output place that
+    cannot be written is one line before the work, not an error after it. Nothing is
+    left behind: the nearest existing folder is tried with a file made and removed."""
+    import tempfile
+
+    problem = path_problem(folder)
+    if problem is not None:
+        return problem
+    p = Path(os.path.abspath(folder))
+    while not p.exists() and p != p.parent:
+        if p.is_symlink():
+            return f"{shown_path(p)} is a dangling symbolic link"
+        p = p.parent
+    if not p.is_dir():
+        return f"{shown_path(p)} is not a folder"
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".ffotsmc-probe-", dir=p)
+    except OSError as exc:
+        return f"cannot write in {shown_path(p)}: {exc.strerror or exc}"
+    os.close(fd)
+    os.unlink(probe)
+    return None

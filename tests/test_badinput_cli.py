@@ -149,3 +149,32 @@ def test_validate_checks_a_long_reference_in_pieces(tmp_path):
     ).replace("duration_s = 5.0", "duration_s = 400.0")
     line = one_line(["validate", str(write_config(tmp_path, text))])
     assert "position" in line and "at t = 178." in line, line
+
+
+# -- output places that cannot be written: refused before the work ------------------
+
+UNWRITABLE = Path("/sys/ffotsmc-test")  # sysfs: no new file, whoever the user is
+
+
+def test_outputs_that_cannot_be_written_are_refused_first(tmp_path):
+    sweep = write_config(tmp_path, SWEEP.format(base=FIG3, axis="values = [6.0, 7.0]", samples=""), "s.toml")
+    a_file = write_config(tmp_path, "", "a-file")
+    cases = [
+        (["sweep", "run", str(sweep), "--out", str(UNWRITABLE / "r.sqlite")], "error: --out: "),
+        (["sweep", "run", str(sweep), "--out", str(a_file / "r.sqlite")], "is not a folder"),
+        (["sweep", "run", str(sweep), "--out", str(tmp_path / "r.sqlite"), "--keep-logs", str(a_file)],
+         "error: --keep-logs: "),
+        (["sweep", "run", str(sweep), "--out", str(tmp_path / "r.sqlite"), "--keep-logs", str(UNWRITABLE)],
+         "error: --keep-logs: "),
+        (["sweep", "run", str(sweep), "--out", str(tmp_path / "r.sqlite"), "--scheduler", ""],
+         "error: --scheduler: empty"),
+        (["tune", FIG3, "--trials", "1", "--out", str(UNWRITABLE / "t.toml")], "error: --out: "),
+        (["identify", FIG3, "--log-dir", str(a_file)], "error: --log-dir: "),
+        (["identify", FIG3, "--out", str(UNWRITABLE / "id.toml")], "error: --out: "),
+        (["identify", FIG3, "--pose-deg", "1e400"], "finite angles"),
+        (["run", FIG3, "-q", "--set", 'log.dir="/dev/null"'], "error: log.dir: /dev/null is not a folder"),
+        (["run", FIG3, "-q", "--log", str(UNWRITABLE / "a.mcap")], "error: --log: "),
+    ]
+    for args, words in cases:
+        assert words in one_line(args), args
+    assert not (tmp_path / "r.sqlite").exists() and not list(tmp_path.glob("*.mcap"))

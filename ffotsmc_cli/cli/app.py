@@ -157,6 +157,18 @@ def _say_provenance_differences(logged) -> None:  # noqa: ANN001
         typer.echo(f"machine differs: {printable(line)}", err=True)
 
 
+def _check_log_place(log: Path | None, log_dir: str) -> None:
+    """Where the log goes, before the run: the option or config key at fault named."""
+    from ffotsmc_cli.files import folder_problem
+
+    option, folder = ("--log", log.parent) if log is not None else ("log.dir", Path(log_dir))
+    if folder.exists() and not folder.is_dir():
+        raise _fail(f"{option}: {folder} is not a folder" + (" (the config's [log] dir)" if log is None else ""))
+    problem = folder_problem(folder)
+    if problem is not None:
+        raise _fail(f"{option}: {folder}: {problem}")
+
+
 def _run_loaded(path, exp, text, variant, log, quiet, dry_run, gui, force, live_options) -> None:  # noqa: ANN001, PLR0913
     from ffotsmc_cli.config import ConfigError
     from ffotsmc_cli.run import run_experiment
@@ -167,6 +179,7 @@ def _run_loaded(path, exp, text, variant, log, quiet, dry_run, gui, force, live_
             variant = resolve(exp, variant)[1]
         except ConfigError as exc:
             raise _fail(f"--variant: {exc}") from None
+    _check_log_place(log, exp.log.dir)
     if gui:
         if exp.plant.type != "pybullet":
             raise _fail('--gui: only for plant.type = "pybullet"')

@@ -170,3 +170,10 @@ def checked_paths(callback: Callable[..., Any]) -> Callable[..., Any]:
             raise fail(f"{shown_path(exc.filename or '')}: file name too long for the file system") from None
 
     return wrapper
+
+
+def check_scheduler(scheduler: str | None) -> None:
+    """An empty ``--scheduler`` is a mistake (an unset shell variable), not a request to
+    run locally: one line and exit 2."""
+    if scheduler is not None and not scheduler.strip():
+        raise fail("--scheduler: empty; give the Dask scheduler's address (tcp://HOST:8786), or leave it out")

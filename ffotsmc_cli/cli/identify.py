@@ -72,6 +72,14 @@ def identify_command(
         raise _fail(f"--format: expected toml or json, got {fmt!r}")
     if out is not None:
         check_out(out, "--out", force)  # before the arm moves
+    from ffotsmc_cli.files import folder_problem
+
+    for option, folder in (("--out", None if out is None else out.parent), ("--log-dir", log_dir)):
+        if folder is not None and folder.exists() and not folder.is_dir():
+            raise _fail(f"{option}: {folder} is not a folder")
+        problem = None if folder is None else folder_problem(folder)
+        if problem is not None:
+            raise _fail(f"{option}: {folder}: {problem}")
     for name, v, lo in (("--duration", duration, 0.0), ("--bandwidth-hz", bandwidth_hz, 0.0)):
         if not (math.isfinite(v) and v > lo):
             raise _fail(f"{name}: must be a positive number, got {v}")
@@ -94,6 +102,8 @@ def identify_command(
         pose = None
         if pose_deg is not None:
             vals = _floats(pose_deg, "--pose-deg")
+            if not all(math.isfinite(v) for v in vals):
+                raise _fail(f"--pose-deg: finite angles needed, got {pose_deg!r}")
             if len(vals) != n:
                 raise _fail(f"--pose-deg: expected {n} values (one per joint), got {len(vals)}")
             pose = [math.radians(v) for v in vals]

@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 from typer.core import TyperGroup
 
-from ffotsmc_cli.cli.common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_RUN_FAILED, fail
+from ffotsmc_cli.cli.common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_RUN_FAILED, check_scheduler, fail
 
 
 class _RunByDefault(TyperGroup):
@@ -71,6 +71,7 @@ def sweep_run(
         raise fail("--resume and --force: choose one")
     if scheduler is not None and jobs is not None:
         raise fail("--jobs is for the local pool; a Dask cluster has its own workers")
+    check_scheduler(scheduler)
     try:
         check_jobs(jobs)
         sweep = load_sweep(resolve_config(sweep_file))

@@ -8,7 +8,8 @@ from typing import Any
 
 import typer
 
-from ffotsmc_cli.cli.common import EXIT_INTERRUPTED, EXIT_RUN_FAILED, SET_HELP, fail
+from ffotsmc_cli.cli.common import EXIT_INTERRUPTED, EXIT_RUN_FAILED, SET_HELP, check_scheduler, fail
+from ffotsmc_cli.files import folder_problem
 
 
 def tune(  # noqa: PLR0913 - one option per knob of a tuning
@@ -79,6 +80,7 @@ def tune(  # noqa: PLR0913 - one option per knob of a tuning
         raise fail(f"--format: expected table, markdown, csv or json, got {fmt!r}")
     if sweep is None and (draws != 8 or robust != "mean"):
         raise fail("--draws and --robust go with --sweep FILE")
+    check_scheduler(scheduler)
     try:
         from ffotsmc_cli.sweep.runner import check_jobs
 
@@ -96,6 +98,9 @@ def tune(  # noqa: PLR0913 - one option per knob of a tuning
     for target in targets.values():
         if target.exists() and not force:
             raise fail(f"--out: {target} exists; give --force to replace it")
+        problem = folder_problem(target.parent)  # before the first trial, not after the last
+        if problem is not None:
+            raise fail(f"--out: {target}: {problem}")
     if storage is None:
         storage = _default_storage(exp)
     results: dict[str, Any] = {}

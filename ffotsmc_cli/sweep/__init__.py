@@ -107,6 +107,45 @@ class _Progress:
             self.bar.stop()
 
 
+#: Points from which validating a sweep says how far it got (about 10 s of checks).
+VALIDATION_NOTE_POINTS = 1000
+
+
+def _validation_note(sweep: Sweep):  # noqa: ANN202
+    """For a long grid: a line on stderr before the points are validated and at every tenth."""
+    n = sweep.n_points
+    if n < VALIDATION_NOTE_POINTS:
+        return None
+    print(f"validating {n} points of {sweep.name} before the first run", file=sys.stderr, flush=True)
+    step = max(1, n // 10)
+
+    def note(i: int) -> None:
+        if (i + 1) % step == 0 and i + 1 < n:
+            print(f"  validated {i + 1} of {n} points", file=sys.stderr, flush=True)
+
+    return note
+
+
+def _check_outputs(out: Path, keep_logs: str | Path | None, resume: bool, force: bool) -> None:
+    """--out and --keep-logs, before any work: an existing results file without --resume
+    or --force, and a place where nothing can be written, are one line each."""
+    from ffotsmc_cli.files import folder_problem
+
+    if out.is_dir():
+        raise ConfigError(f"--out: {out} is a directory")
+    if not resume and not force and (out.exists() or out.is_symlink()):
+        raise FileExistsError(17, "results file exists (--resume to continue it, --force to replace it)", str(out))
+    problem = folder_problem(out.parent)
+    if problem is not None:
+        raise ConfigError(f"--out: {out}: {problem}")
+    if keep_logs is not None:
+        if Path(keep_logs).exists() and not Path(keep_logs).is_dir():
+            raise ConfigError(f"--keep-logs: {keep_logs} is not a folder")
+        problem = folder_problem(keep_logs)
+        if problem is not None:
+            raise ConfigError(f"--keep-logs: {keep_logs}: {problem}")
+
+
 def run_sweep(
     sweep: Sweep,
     out: str | Path,
@@ -119,7 +158,10 @@ def run_sweep(
     progress: bool | None = None,
 ) -> SweepOutcome:
     """Run every (point, variant) of ``sweep`` not yet in ``out``; see the module docstrings."""
-    plant_type = check_sweep(sweep)  # every point validated before the first run
+    _check_outputs(Path(out), keep_logs, resume, force)  # before the points are validated
+    if progress is None:
+        progress = sys.stderr.isatty()
+    plant_type = check_sweep(sweep, _validation_note(sweep) if progress is not False else None)
     if scheduler:
         probe_scheduler(scheduler)  # a scheduler that does not answer: nothing is started
     points = sweep.points()
@@ -164,8 +206,6 @@ def run_sweep(
         if (p.index, v) not in done
     ]
     outcome = SweepOutcome(total=len(points) * len(sweep.variants), already_done=len(done))
-    if progress is None:
-        progress = sys.stderr.isatty()
     bar = _Progress(progress, outcome.total, len(done), sweep.name)
     started = time.monotonic()
 

@@ -37,6 +37,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -351,11 +352,12 @@ def load_sweep(path: str | Path) -> Sweep:
     return sweep
 
 
-def check_sweep(sweep: Sweep) -> str:
+def check_sweep(sweep: Sweep, on_point: Callable[[int], None] | None = None) -> str:
     """Validate the base config at every point before anything runs (one line on failure).
 
     Returns the plant type. A wall-clock (hardware) plant is refused: a sweep runs
     hundreds of experiments, in parallel, which one real arm cannot do.
+    ``on_point(i)`` is called after the i-th point is validated (progress).
     """
     from ffotsmc_cli.config.experiment import load_experiment
     from ffotsmc_cli.plants.base import plant_class
@@ -363,7 +365,7 @@ def check_sweep(sweep: Sweep) -> str:
     from ffotsmc_cli.run.setup import make_trajectory
 
     plant_type = ""
-    for point in sweep.points():
+    for i, point in enumerate(sweep.points()):
         try:
             exp, _ = load_experiment(sweep.base, point.overrides)
             make_trajectory(exp)
@@ -382,4 +384,6 @@ def check_sweep(sweep: Sweep) -> str:
                 )
         except ValueError as exc:
             raise ConfigError(f"{sweep.path}: plant.type: {exc}") from None
+        if on_point is not None:
+            on_point(i)
     return plant_type

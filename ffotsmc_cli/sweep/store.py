@@ -68,10 +68,15 @@ class ResultStore:
         self._lock: Any = None
         if lock:
             self._take_lock()
-        self.db = sqlite3.connect(self.path, timeout=30)
-        self.db.execute("PRAGMA journal_mode=WAL")
-        self.db.execute("PRAGMA synchronous=NORMAL")
-        self.db.executescript(_SCHEMA)
+        try:
+            self.db = sqlite3.connect(self.path, timeout=30)
+            self.db.execute("PRAGMA journal_mode=WAL")
+            self.db.execute("PRAGMA synchronous=NORMAL")
+            self.db.executescript(_SCHEMA)
+        except sqlite3.OperationalError as exc:  # unwritable, locked, read-only file system
+            if self._lock is not None:
+                self._lock.close()
+            raise ConfigError(f"{self.path}: cannot write the results file: {exc}") from None
         self._columns = {r[1] for r in self.db.execute("PRAGMA table_info(runs)")}
 
     def _take_lock(self) -> None:
