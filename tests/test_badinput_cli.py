@@ -178,3 +178,61 @@ def test_outputs_that_cannot_be_written_are_refused_first(tmp_path):
     for args, words in cases:
         assert words in one_line(args), args
     assert not (tmp_path / "r.sqlite").exists() and not list(tmp_path.glob("*.mcap"))
+
+
+# -- what a new user sees -------------------------------------------------------------
+
+
+def test_help_summaries_are_not_cut_at_eq():
+    res = runner.invoke(app, ["--help"])
+    assert res.exit_code == 0
+    lines = {ln.split()[0]: ln for ln in res.output.splitlines() if ln.startswith("  ") and ln.split()}
+    assert "MAE table (eq. (37))" in lines["compare"], lines["compare"]
+    assert "of eq. (2)" in lines["identify"], lines["identify"]
+
+
+def test_named_variants_are_listed_and_run(tmp_path):
+    orders = "".join(
+        f"\n[controller.orders.{name}]\nbeta = {o}\nalpha = {o}\nr1 = {o}\nr2 = {o}\n"
+        for name, o in (("slow", 0.9), ("fast", 0.5))
+    )
+    cfg = write_config(tmp_path, PAPER_FIG3.read_text() + orders)
+    res = runner.invoke(app, ["validate", str(cfg)])
+    assert res.exit_code == 0 and "--variant also slow, fast" in res.output, res.output
+    line = one_line(["run", str(cfg), "-q", "--variant", "nope"])
+    assert "slow, fast" in line, line
+    res = runner.invoke(app, ["run", str(cfg), "-q", "--variant", "fast", "--set", "run.duration_s=0.05",
+                              "--log", str(tmp_path / "fast.mcap")])
+    assert res.exit_code == 0 and "(fast)" in res.output, res.output
+    assert "[controller.orders.NAME]" in " ".join(runner.invoke(app, ["run", "--help"]).output.split())
+
+
+def test_tune_below_the_start_up_trials_is_a_random_search(tmp_path):
+    proc = cli("tune", FIG3, "--trials", "2", "--set", "run.duration_s=0.05", "--out", str(tmp_path / "t.toml"),
+               "--storage", f"sqlite:///{tmp_path / 't.db'}", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "warning: --trials 2 is within TPE's 10 random start-up trials" in proc.stderr
+    assert "importance n/a (a random search: 2 trials)" in proc.stdout, proc.stdout
+
+
+def test_grid_report_and_damaged_results(tmp_path):
+    import sqlite3
+
+    sweep = write_config(tmp_path, SWEEP.format(base=FIG3, axis="values = [6.0, 7.0]", samples=""), "s.toml")
+    out = tmp_path / "g.sqlite"
+    assert runner.invoke(app, ["sweep", "run", str(sweep), "--out", str(out), "-q"]).exit_code == 0
+    res = runner.invoke(app, ["sweep", "report", str(out), "--plot", str(tmp_path / "g.png")])
+    assert res.exit_code == 0, res.output
+    text = res.output
+    assert "MAE against the swept values, one run per cell (joint1 (deg)" in text
+    table = text.split("MAE against the swept values", 1)[1].split("\n\n")[1].splitlines()
+    assert table[0].split() == ["plant.m", "FFOTSMCSPO"] and [r.split()[0] for r in table[1:]] == ["6", "7"]
+    assert "over the grid's cells (designed, not random draws)" in text
+    assert (tmp_path / "g.png").stat().st_size > 1000
+    for table_name, column, value in (("runs", "mae", "{not json"), ("points", "params", "[1, 2]")):
+        bad = tmp_path / f"bad-{table_name}.sqlite"
+        bad.write_bytes(out.read_bytes())
+        with sqlite3.connect(bad) as db:
+            db.execute(f"UPDATE {table_name} SET {column} = ?", (value,))
+        db.close()
+        assert "a results file with damaged contents" in one_line(["sweep", "report", str(bad)])

@@ -59,8 +59,9 @@ def run(
     ),
     log: Path | None = typer.Option(None, "--log", help="Write the MCAP log here."),
     variant: str | None = typer.Option(None, "--variant", help=(
-            "Run this controller instead of the config's own: a variant (the five, or one of "
-            "the config's [controller.orders.NAME]), PID or ADRC."
+            "Run this controller instead of the config's own: SMCSPO, TSMCSPO, FOSMCSPO, "
+            "FOTSMCSPO, FFOTSMCSPO, a NAME of the config's [controller.orders.NAME] "
+            "(`ffotsmc validate` lists them), PID or ADRC."
         ),),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     dry_run: bool = typer.Option(
@@ -421,10 +422,16 @@ def validate(
         typer.echo(
             f"ok: {path} ({exp.name}, {exp.plant.type}, "
             f"{exp.n_joints} joint{'' if exp.n_joints == 1 else 's'}, "
-            f"controller {own_label(exp)})"
+            f"controller {own_label(exp)}{_named_variants(exp)})"
         )
     if bad:
         raise typer.Exit(EXIT_BAD_INPUT)
+
+
+def _named_variants(exp) -> str:  # noqa: ANN001
+    """The config's own sets of orders, ``--variant NAME``: "; --variant also a, b"."""
+    orders = getattr(exp.controller, "orders", None) or {}
+    return f"; --variant also {', '.join(orders)}" if orders else ""
 
 
 @app.command()
@@ -445,6 +452,9 @@ def configs() -> None:
                 desc = "(unreadable)"
             mark = " (default)" if name == DEFAULT_CONFIG else ""
             typer.echo(f"  {name}{mark}\n      {path}\n      {desc.strip().splitlines()[0] if desc else ''}")
+            orders = doc.get("controller", {}).get("orders", {}) if desc != "(unreadable)" else {}
+            if isinstance(orders, dict) and orders:
+                typer.echo(f"      --variant also {', '.join(orders)} ([controller.orders.NAME])")
 
 
 @app.callback(invoke_without_command=True)

@@ -145,8 +145,13 @@ def sweep_report(
     except ConfigError as exc:
         raise fail(str(exc)) from None
     try:
-        rep = build_report(store)
-        text = render_report(rep, fmt)
+        try:
+            rep = build_report(store)
+            text = render_report(rep, fmt)
+        except (ValueError, KeyError, TypeError, AttributeError, IndexError) as exc:
+            # JSON of the file's own tables that is not what the sweep wrote (edited, damaged)
+            why = " ".join(str(exc).split())[:120]
+            raise fail(f"{results}: a results file with damaged contents ({type(exc).__name__}: {why})") from None
         if out is None:
             typer.echo(text, nl=False)
         else:

@@ -103,15 +103,24 @@ def tune(  # noqa: PLR0913 - one option per knob of a tuning
             raise fail(f"--out: {target}: {problem}")
     if storage is None:
         storage = _default_storage(exp)
+    from ffotsmc_cli.tune.study import TPE_STARTUP_TRIALS
+
+    random_search = trials <= TPE_STARTUP_TRIALS
+    if random_search:
+        typer.echo(
+            f"warning: --trials {trials} is within TPE's {TPE_STARTUP_TRIALS} random start-up trials: this is "
+            f"a random search (no importances; give --trials {TPE_STARTUP_TRIALS + 20} or more to tune)",
+            err=True,
+        )
     results: dict[str, Any] = {}
     for v in names:
         results[v] = _tune_one(
             path, v, params[v], fixed, obj, trials, seed, storage,
             _study_name(study, v, len(names)), pruner, jobs, scheduler,
-            targets[v], plot if not many else None, force, quiet,
+            targets[v], plot if not many else None, force, quiet, random_search,
         )  # fmt: skip
     if len(names) > 1 or variants is not None:
-        _comparison(path, exp, fixed, names, results, targets, fmt, jobs)
+        _comparison(path, exp, fixed, names, results, targets, fmt, jobs, random_search)
 
 
 def _study_name(given: str | None, variant: str, n_variants: int) -> str | None:
@@ -180,7 +189,7 @@ def _plan(config, variant, variants, sets, space, objective, sweep, draws, robus
 
 def _tune_one(  # noqa: PLR0913
     path, variant, params, fixed, obj, trials, seed, storage, study_name, pruner, jobs, scheduler,
-    target, plot, force, quiet,
+    target, plot, force, quiet, random_search=False,
 ):  # noqa: ANN001, ANN202  # fmt: skip
     from ffotsmc_cli.config import ConfigError
     from ffotsmc_cli.tune.output import best_config_text, best_trial, best_trials_table, counts, importances
@@ -232,7 +241,7 @@ def _tune_one(  # noqa: PLR0913
     typer.echo(f"best       {best.value:.6g} (trial {best.number}): {obj.describe()}")
     typer.echo("best trials:")
     typer.echo(best_trials_table(spec, st), nl=False)
-    imp, why = importances(st)
+    imp, why = ({}, f"a random search: {trials} trials") if random_search else importances(st)
     typer.echo("importance " + (", ".join(f"{k} {v:.2f}" for k, v in imp.items()) if imp else f"n/a ({why})"))
     try:
         text = best_config_text(spec, st, target)
@@ -254,15 +263,17 @@ def _tune_one(  # noqa: PLR0913
     return {"study": st, "best": best, "config": first, "wall_s": outcome.wall_s, "counts": c}
 
 
-def _comparison(path, exp, fixed, names, results, targets, fmt, jobs) -> None:  # noqa: ANN001, PLR0913
-    """The tuning summary, then the MAE tables with the config's gains and tuned."""
+def _comparison(path, exp, fixed, names, results, targets, fmt, jobs, random_search=False) -> None:  # noqa: ANN001, PLR0913
+    """The tuning summary, then the MAE tables with the config's gains and tuned (below
+    TPE's start-up trials: the best of a random search, and said so)."""
     from ffotsmc_cli.analysis.mae import build_table, mae_for_table, render
     from ffotsmc_cli.config import ConfigError, load_experiment
     from ffotsmc_cli.run.compare import run_variants
     from ffotsmc_cli.tune.compare import run_configs
 
-    typer.echo("\ntuning summary (objective per variant: the config's gains, tuned):")
-    typer.echo(f"{'variant':12s}{'config':>12s}{'tuned':>12s}{'ratio':>8s}  trials  wall s")
+    best_name = "best" if random_search else "tuned"
+    typer.echo(f"\ntuning summary (objective per variant: the config's gains, {best_name}):")
+    typer.echo(f"{'variant':12s}{'config':>12s}{best_name:>12s}{'ratio':>8s}  trials  wall s")
     for v in names:
         r = results[v]
         cfg = r["config"].value if r["config"] is not None and r["config"].value is not None else float("nan")
@@ -280,11 +291,15 @@ def _comparison(path, exp, fixed, names, results, targets, fmt, jobs) -> None:  
         tuned = run_configs(loaded, jobs=jobs).results
     except ConfigError as exc:
         raise fail(str(exc)) from None
-    for title, res in (("shared gains (the config's)", shared), ("each variant tuned (same budget)", tuned)):
+    own = "each variant tuned (same budget)"
+    if random_search:
+        own = "each variant's best of a random search (same budget)"
+    for title, res in (("shared gains (the config's)", shared), (own, tuned)):
         table = build_table({r.variant: mae_for_table(r.status, r.mae) for r in res}, res[0].revolute or None)
         typer.echo(f"\nMAE, {title}:")
         typer.echo(render(table, fmt), nl=False)
-    typer.echo("\nreproduce the tuned table: ffotsmc compare " + " ".join(str(targets[v]) for v in names))
+    which = "last" if random_search else "tuned"
+    typer.echo(f"\nreproduce the {which} table: ffotsmc compare " + " ".join(str(targets[v]) for v in names))
 
 
 def register(app: typer.Typer) -> None:

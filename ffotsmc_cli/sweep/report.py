@@ -90,6 +90,10 @@ class Report:
     #: (when, provenance) of the machine that wrote the results: "created", then one
     #: entry per resume on a machine that differed (logs/provenance.py)
     machines: list[tuple[str, dict[str, Any]]] = field(default_factory=list)
+    #: A grid sweep: its swept keys, and per point (its values, variant -> the MAE,
+    #: geometric mean over rows if several; None: did not complete; absent: no result)
+    grid_keys: list[str] = field(default_factory=list)
+    grid: list[tuple[dict[str, Any], dict[str, float | None]]] = field(default_factory=list)
 
 
 def _ordered_rows(names: set[str]) -> list[str]:
@@ -208,6 +212,19 @@ def build_report(store: ResultStore) -> Report:
             + ", ".join(f"{v} {k}" for v, k in losses.items() if k)
             + "): each loses its paired comparisons and ranks last at its point"
         )
+    grid_keys: list[str] = []
+    grid: list[tuple[dict[str, Any], dict[str, float | None]]] = []
+    if _is_grid(meta):
+        pts = {p["point"]: p["params"] for p in store.points()}
+        grid_keys = list(next(iter(pts.values())).keys()) if pts else []
+        score = {(run["point"], run["variant"]): run for run in runs}
+        for p, params in sorted(pts.items()):
+            cells: dict[str, float | None] = {}
+            for v in variants:
+                run = score.get((p, v))
+                if run is not None:
+                    cells[v] = _score(run["mae"], rows, None) if run["status"] == "completed" else None
+            grid.append((params, cells))
     return Report(
         meta.get("name", "?"),
         variants,
@@ -226,6 +243,8 @@ def build_report(store: ResultStore) -> Report:
         losses=losses,
         share_label="share of designed cells" if _is_grid(meta) else "share of points",
         machines=_machines(meta),
+        grid_keys=grid_keys,
+        grid=grid,
     )
 
 
@@ -244,6 +263,13 @@ def _machines(meta: dict[str, str]) -> list[tuple[str, dict[str, Any]]]:
 
 
 # --- rendering --------------------------------------------------------------------------
+
+
+def _value(v: Any) -> str:
+    """A swept value as a table cell: a number in %g, anything else as TOML would write it."""
+    if isinstance(v, float):
+        return f"{v:g}"
+    return json.dumps(v) if not isinstance(v, str) else v
 
 
 def _g(v: float) -> str:
@@ -323,7 +349,19 @@ def render_report(rep: Report, fmt: str) -> str:
             table(["item", "value"], [[k, v] for k, v in provenance_rows(prov)])
     else:
         out += ["Machine: not recorded (a results file from an older version)", ""]
-    heading("Median MAE [95 % bootstrap interval] over each variant's completed runs (n)")
+    if rep.grid:
+        what = rep.rows[0] + f" ({rep.units[rep.rows[0]]})" if len(rep.rows) == 1 else "geometric mean over rows"
+        heading(f"MAE against the swept values, one run per cell ({what}; failed: did not complete)")
+        table(
+            [*rep.grid_keys, *rep.variants],
+            [
+                [_value(params.get(k)) for k in rep.grid_keys]
+                + [("failed" if cells[v] is None else _g(cells[v])) if v in cells else "-" for v in rep.variants]
+                for params, cells in rep.grid
+            ],
+        )
+    over = "the grid's cells (designed, not random draws)" if rep.grid else "each variant's completed runs"
+    heading(f"Median MAE [95 % bootstrap interval] over {over} (n)")
     median_table(rep.medians)
     n_common = next((m[r][0] for m in rep.common_medians.values() for r in rep.rows), 0)
     heading(
@@ -368,7 +406,7 @@ def _as_json(rep: Report) -> dict[str, Any]:
     def num(v: float) -> float | None:
         return v if math.isfinite(v) else None
 
-    return {
+    out = {
         "name": rep.name,
         "points": rep.n_points,
         "variants": rep.variants,
@@ -430,6 +468,12 @@ def _as_json(rep: Report) -> dict[str, Any]:
         },
         "notes": rep.notes,
     }
+    if rep.grid:
+        out["grid"] = [
+            {"values": params, "mae": {v: (None if x is None else num(x)) for v, x in cells.items()}}
+            for params, cells in rep.grid
+        ]
+    return out
 
 
 def _as_csv(rep: Report) -> str:
@@ -476,6 +520,8 @@ def plot_report(store: ResultStore, path: str | Path, row: str | None = None, fo
         raise ValueError(f"--row: {row!r} is not a row of this sweep ({', '.join(rows)})")
     if len(grid_axes) == 2 and int(meta.get("samples", "1")) == 1:
         fig = _grid_maps(plt, store, runs, variants, rows, row, grid_axes)
+    elif _is_grid(meta):
+        fig = _grid_lines(plt, store, runs, variants, rows, row, meta.get("name", ""))
     else:
         fig = _distributions(plt, runs, variants, rows if row is None else [row], meta.get("name", ""))
     try:
@@ -513,8 +559,38 @@ def _distributions(plt: Any, runs: list[dict], variants: list[str], rows: list[s
         ax.set_title(f"{r} ({'deg' if r.startswith('joint') else 'mm'})", fontsize=9)
     for ax in list(axes.flat)[len(rows) :]:
         ax.set_visible(False)
-    fig.suptitle(f"MAE per variant over the sweep {name}", fontsize=10)
+    _title(fig, f"MAE per variant over the sweep {name}", 3.2 * ncol)
+    return fig
+
+
+def _title(fig: Any, text: str, width_in: float) -> None:
+    """A figure title wrapped to the figure's width (a long sweep name is never clipped)."""
+    import textwrap
+
+    fig.suptitle(textwrap.fill(text, max(20, int(width_in * 12))), fontsize=10)
     fig.tight_layout()
+
+
+def _grid_lines(
+    plt: Any, store: ResultStore, runs: list[dict], variants: list[str], rows: list[str], row: str | None, name: str
+) -> Any:
+    """A grid of one swept key (or of keys swept together, or several axes not drawn as
+    maps): the MAE of each variant against the cell, in the order of the points."""
+    pts = {p["point"]: p["params"] for p in store.points()}
+    order = sorted(pts)
+    labels = [", ".join(_value(v) for v in pts[p].values()) for p in order]
+    score = {(r["point"], r["variant"]): _score(r["mae"], rows, row) for r in runs}
+    fig, ax = plt.subplots(figsize=(max(5.0, 0.5 * len(order) + 2), 3.6))
+    for v in variants:
+        ax.plot(range(len(order)), [score.get((p, v), math.nan) for p in order], marker="o", label=v)
+    ax.set_yscale("log")
+    ax.set_xticks(range(len(order)), labels, rotation=45 if len(order) > 6 else 0, fontsize=7)
+    keys = ", ".join(next(iter(pts.values())).keys()) if pts else ""
+    ax.set_xlabel(keys, fontsize=8)
+    unit = "" if row is None and len(rows) > 1 else f" ({'deg' if (row or rows[0]).startswith('joint') else 'mm'})"
+    ax.set_ylabel(f"MAE {row or (rows[0] if len(rows) == 1 else 'geometric mean over rows')}{unit}", fontsize=8)
+    ax.legend(fontsize=7)
+    _title(fig, f"MAE against the swept values, sweep {name}", fig.get_figwidth())
     return fig
 
 

@@ -137,7 +137,9 @@ def open_study(spec: TuneSpec) -> Any:
             )
     except (SQLAlchemyError, ValueError, ImportError, ModuleNotFoundError) as exc:
         raise ConfigError(f"--storage: cannot open {spec.storage}: {str(exc).splitlines()[0]}") from None
-    sampler = optuna.samplers.TPESampler(seed=spec.seed, constant_liar=True)
+    sampler = optuna.samplers.TPESampler(
+        seed=spec.seed, constant_liar=True, n_startup_trials=TPE_STARTUP_TRIALS
+    )
     pruner: Any = (
         optuna.pruners.MedianPruner(n_startup_trials=5, n_warmup_steps=1)
         if spec.pruner == "median"
@@ -286,6 +288,11 @@ def _cluster_threads(scheduler: str) -> int:
 
 
 OnTrial = Callable[[Any, str], None]
+
+
+#: Trials TPE draws at random before it models anything (Optuna's default): a
+#: budget of at most this many is a random search.
+TPE_STARTUP_TRIALS = 10
 
 
 def run_study(
