@@ -96,10 +96,22 @@ def test_csv_and_mat_hold_every_tick_of_the_log_exactly(iiwa_log, tmp_path):
 
     cli("export", str(iiwa_log), "--out", str(tmp_path / "a.mat"), check_rc=0)  # format from the suffix
     mat = loadmat(tmp_path / "a.mat")
-    assert [str(np.ravel(c)[0]) for c in mat["columns"].ravel()] == list(want)
+    # One N x n matrix per signal, its columns the joints (the CSV's columns, joined).
+    assert [str(np.ravel(j)[0]) for j in mat["joints"].ravel()] == joints
+    signals = [str(np.ravel(c)[0]) for c in mat["signals"].ravel()]
+    assert signals[:3] == ["k", "t_s", "x"] and "tau" in signals and "ee_d" in signals
+    assert mat["x"].shape == (200, 7) and mat["ee"].shape == (200, 3) and mat["k"].shape == (200, 1)
+    assert str(mat["units"][0, 0]["tau"][0]) == "Nm" and str(mat["units"][0, 0]["ee"][0]) == "m"
     for name, values in want.items():
-        assert mat[name].shape == (200, 1)
-        np.testing.assert_array_equal(mat[name].ravel(), np.array(values, dtype=float), err_msg=name)
+        sig, _, rest = name.partition("_lbr_iiwa_joint_")
+        if rest:
+            column = mat[sig][:, int(rest.split("_")[0]) - 1]
+        elif name.startswith(("ee_x", "ee_y", "ee_z", "ee_d_")):
+            sig, axis = name[:-2].rsplit("_", 1)
+            column = mat[sig][:, "xyz".index(axis)]
+        else:
+            column = mat[name][:, 0]
+        np.testing.assert_array_equal(column, np.array(values, dtype=float), err_msg=name)
     info = mat["ffotsmc"][0, 0]
     assert str(info["variant"][0]) == "FFOTSMCSPO" and str(info["status"][0]) == "completed"
     assert all(len(n) <= 63 and n.isidentifier() for n in want)  # MATLAB variable names

@@ -17,10 +17,14 @@ paper have no SI unit of their own, and their names say what they are scaled by:
 
 CSV: one header row, then one row per tick, every value printed with 17
 significant digits (``%.17g``), so a reader gets the logged float64 back exactly.
-MAT: scipy's ``savemat`` (MATLAB 5 format; the paper's rig was MATLAB-based), one
-N x 1 double per column, ``columns`` (the names in order) and ``ffotsmc``, a
-struct of the log's metadata, end record and, for a damaged or truncated log,
-what is missing.
+MAT: scipy's ``savemat`` (MATLAB 5 format; the paper's rig was MATLAB-based), as
+MATLAB users index a signal: one N x n double per per-joint signal (``x``,
+``tau``, ... ; column j is joint j, ``x(:, 3)``), N x 3 for ``ee`` and ``ee_d``
+(x, y, z in m), N x 1 for ``k``, ``t_s``, the loop timing and ``overrun``;
+``joints`` (the joint names in column order), ``units`` (a struct: signal ->
+unit of each column, comma-separated where the joints' kinds differ),
+``signals`` (the matrices' names in order) and ``ffotsmc``, a struct of the log's
+metadata, end record and, for a damaged or truncated log, what is missing.
 
 The output file is created exclusively (``open(..., "x")``): an existing file is
 never replaced unless ``force``, and then through a temporary file renamed over
@@ -163,15 +167,47 @@ def _write_csv(fh: Any, cols: list[tuple[str, NDArray[np.float64]]]) -> None:
         np.savetxt(fh, table, fmt="%.17g", delimiter=",")
 
 
-def _write_mat(fh: Any, cols: list[tuple[str, NDArray[np.float64]]], log: Any, note: str) -> None:
+#: Names of the MAT file's own variables, never those of a signal.
+_MAT_OWN = ("joints", "units", "signals", "ffotsmc")
+
+
+def matrices(log: Any) -> list[tuple[str, NDArray[np.float64], str]]:
+    """(name, N x n matrix, unit of its columns) of every signal of ``log``, in the
+    tick message's order: the MAT export's variables."""
+    d = log.data
+    revolute = log.revolute
+    out: list[tuple[str, NDArray[np.float64], str]] = [("k", d["k"], ""), ("t_s", d["t"], "s")]
+    for sig in log.joint_signals:
+        units = [JOINT_UNITS[sig][0 if r else 1] for r in revolute] if sig in JOINT_UNITS else [""]
+        out.append((sig, d[sig], units[0] if len(set(units)) == 1 else ", ".join(units)))
+    if log.has_ee:
+        out += [(sig, d[sig], "m") for sig in EE_SIGNALS]
+    out += [(sig, d[sig], "s") for sig in TIMING_SIGNALS]
+    out.append(("overrun", d["overrun"], ""))
+    taken: set[str] = set(_MAT_OWN)
+    named = []
+    for name, values, unit in out:
+        ident = _ident(name)[:MAX_NAME]
+        while ident in taken:  # a plug-in signal called like another variable
+            ident = f"s_{ident}"[:MAX_NAME]
+        taken.add(ident)
+        m = np.asarray(values, dtype=np.float64)
+        named.append((ident, m.reshape(len(m), -1), unit))
+    return named
+
+
+def _write_mat(fh: Any, log: Any, note: str) -> None:
     from scipy.io import savemat
 
     info = {k: str(v) for k, v in log.meta.items() if _ident(k) == k}
     info.update({f"end_{k}": str(v) for k, v in (log.end or {}).items() if _ident(k) == k})
     info["status"] = log.status
     info["incomplete"] = note
-    mdict: dict[str, Any] = {n: np.asarray(v, dtype=np.float64).reshape(-1, 1) for n, v in cols}
-    mdict["columns"] = np.array([n for n, _ in cols], dtype=object)
+    mats = matrices(log)
+    mdict: dict[str, Any] = {name: m for name, m, _ in mats}
+    mdict["joints"] = np.array(list(log.joint_names), dtype=object)
+    mdict["units"] = {name: unit for name, _, unit in mats}
+    mdict["signals"] = np.array([name for name, _, _ in mats], dtype=object)
     mdict["ffotsmc"] = info
     savemat(fh, mdict, do_compression=True, oned_as="column")
 
@@ -195,7 +231,7 @@ def export(log_path: str | Path, out: str | Path, fmt: str, *, force: bool = Fal
             if fmt == "csv":
                 _write_csv(fh, cols)
             else:
-                _write_mat(fh, cols, log, note)
+                _write_mat(fh, log, note)
         if tmp is not None:
             os.replace(tmp, path)
     except BaseException as exc:
