@@ -22,7 +22,8 @@ def export_command(
     out: Path | None = typer.Option(None, "--out", help="File to write (default: LOG with .csv or .mat)."),
     force: bool = typer.Option(False, "--force", help="Replace --out if it exists."),
 ) -> None:
-    """Every per-tick signal of a log as CSV or MATLAB .mat, one column per joint, units in the names."""
+    """Every per-tick signal of a log: CSV (one column per joint, units in the names) or MATLAB .mat
+    (one N x n matrix per signal, its columns the joints)."""
     from ffotsmc_cli.analysis.export import ExportError, export
     from ffotsmc_cli.logs import LogError
 
