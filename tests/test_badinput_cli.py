@@ -236,3 +236,28 @@ def test_grid_report_and_damaged_results(tmp_path):
             db.execute(f"UPDATE {table_name} SET {column} = ?", (value,))
         db.close()
         assert "a results file with damaged contents" in one_line(["sweep", "report", str(bad)])
+
+
+@pytest.mark.parametrize(
+    "inputs",
+    [
+        "[1, 2]",
+        '{"trajectory.file": 5}',
+        '{"trajectory.file": {"path": "a\\u0000b", "sha256": "0", "attachment": "x"}}',
+        '{"trajectory.file": {"path": "' + "p" * 300 + '", "sha256": "0"}}',
+        '"' + "[" * 5000 + '"',
+    ],
+)
+def test_crafted_inputs_metadata(tmp_path, inputs):
+    import numpy as np
+
+    from ffotsmc_cli.logs import JOINT_SIGNALS, LogWriter
+
+    log = tmp_path / "crafted.mcap"
+    w = LogWriter(log, n_joints=1, with_ee=False, start_time_ns=0, config_text=PAPER_FIG3.read_text(),
+                  metadata={"name": "crafted", "variant": "FFOTSMCSPO", "sample_time_s": "0.002", "inputs": inputs})
+    for k in range(5):
+        w.write(k, k * 0.002, tuple(np.zeros((len(JOINT_SIGNALS), 1))), None, None, 0.0, 0.0, 0.0, False)
+    w.finish("completed")
+    one_line(["run", "--from-log", str(log), "-q", "--log", str(tmp_path / "out.mcap")])
+    assert not (tmp_path / "out.mcap").exists()

@@ -28,7 +28,7 @@ from pydantic import BaseModel
 
 from ffotsmc_cli.config.overrides import Override, apply_overrides
 from ffotsmc_cli.config.types import MAX_CSV_BYTES, ConfigError
-from ffotsmc_cli.files import open_regular
+from ffotsmc_cli.files import open_regular, path_problem
 from ffotsmc_cli.logs.integrity import MAX_ATTACHMENT
 
 #: Names of config fields that hold the path of a file the run reads.
@@ -157,7 +157,8 @@ def config_from_log(log: Any, folder: Path) -> tuple[dict[str, Any], list[str]]:
         key = _input_key(log, raw_key)
         original = Path(str(entry.get("path", "")))
         sha = str(entry.get("sha256", ""))
-        if str(original) and _same_file(original, sha):
+        # a path no file can have (a NUL byte, a name too long) is a file that is gone
+        if str(original) and path_problem(str(entry.get("path", ""))) is None and _same_file(original, sha):
             overrides.append(Override(key, "=", str(original)))
             continue
         name = entry.get("attachment")
