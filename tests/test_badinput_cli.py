@@ -261,3 +261,15 @@ def test_crafted_inputs_metadata(tmp_path, inputs):
     w.finish("completed")
     one_line(["run", "--from-log", str(log), "-q", "--log", str(tmp_path / "out.mcap")])
     assert not (tmp_path / "out.mcap").exists()
+
+
+@pytest.mark.parametrize(
+    ("rows", "words"),
+    [("0,0\n1e300,0\n", "the samples span 1e+300 s; at most 1e+06 s"), ("0,0\n1e-300,1\n0.002,0\n", "not finite")],
+)
+def test_csv_trajectory_time_column(tmp_path, rows, words):
+    (tmp_path / "traj.csv").write_text("t,x1\n" + rows)
+    text = PAPER_FIG3.read_text().replace(
+        '[trajectory]\ntype = "constant"\nposition = 0.0', '[trajectory]\ntype = "csv"\nfile = "traj.csv"'
+    )
+    assert words in one_line(["validate", str(write_config(tmp_path, text))])

@@ -289,6 +289,11 @@ def _check_move(
                 )
 
 
+#: Longest time a CSV trajectory may span (s): about 11 days, far beyond any run a
+#: machine can hold at a millisecond's sample time.
+MAX_CSV_SPAN_S = 1e6
+
+
 def load_csv(
     path: str | Path,
     n_joints: int,
@@ -372,6 +377,8 @@ def load_csv(
                 f"{p}: no 't' column; set trajectory.sample_time_s to the file's sample spacing"
             )
         t = np.arange(rows.shape[0]) * sample_time_s
+    if not t[-1] <= MAX_CSV_SPAN_S:  # a gap of 1e300 s: no run could follow it
+        raise ConfigError(f"{p}: the samples span {t[-1]:g} s; at most {MAX_CSV_SPAN_S:g} s")
     scale = math.pi / 180.0 if units == "deg" else 1.0
     x = rows[:, [col[h] for h in xs]]
     if vs[0] in col:
@@ -382,6 +389,10 @@ def load_csv(
         a = rows[:, [col[h] for h in as_]]
     else:
         a = np.gradient(v, t, axis=0, edge_order=2) if t.size > 2 else np.gradient(v, t, axis=0)
+    for what, d in (("velocity", v), ("acceleration", a)):
+        if not np.isfinite(d).all():
+            k = int(np.argmax(~np.isfinite(d).all(axis=1)))
+            raise ConfigError(f"{p}:{data_lines[k]}: the {what} there is not finite (samples too close in t)")
     if limits is not None:
         _check_samples(p, data_lines, x, v, a, limits, n, units)
     return SampledTrajectory(t, x * scale, v * scale, a * scale)

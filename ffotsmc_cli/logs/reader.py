@@ -259,7 +259,9 @@ def _decompress(chunk: Any) -> bytes:
     """The chunk's records, at most its declared size, checked against its CRC."""
     size = chunk.uncompressed_size
     if size > MAX_CHUNK_BYTES:
-        raise _BadChunk(f"chunk declares {size} bytes uncompressed (at most {MAX_CHUNK_BYTES})")
+        raise _BadChunk(
+            f"chunk declares {size} bytes uncompressed (at most {MAX_CHUNK_BYTES}; not decompressed)"
+        )
     try:
         if chunk.compression == "lz4":
             d = lz4.frame.LZ4FrameDecompressor()
@@ -276,6 +278,8 @@ def _decompress(chunk: Any) -> bytes:
         raise
     except Exception as exc:  # noqa: BLE001 - lz4 and zstd raise their own error types
         raise _BadChunk(f"chunk does not decompress ({type(exc).__name__})") from None
+    if len(records) > size:  # a decompression bomb, or a damaged size field: not expanded further
+        raise _BadChunk(f"chunk decompresses to more than its declared {size} bytes (not expanded further)")
     if len(records) != size:
         raise _BadChunk("chunk fails its size check")
     if chunk.uncompressed_crc and zlib.crc32(records) != chunk.uncompressed_crc:
