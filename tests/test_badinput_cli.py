@@ -273,3 +273,12 @@ def test_csv_trajectory_time_column(tmp_path, rows, words):
         '[trajectory]\ntype = "constant"\nposition = 0.0', '[trajectory]\ntype = "csv"\nfile = "traj.csv"'
     )
     assert words in one_line(["validate", str(write_config(tmp_path, text))])
+
+
+@pytest.mark.parametrize("interface", ["socketcan", "pcan", "slcan", "kvaser"])
+def test_a_bus_that_cannot_open_is_one_line(tmp_path, interface):
+    from conftest import emulated_iiwa_text
+
+    text = emulated_iiwa_text(0.1).replace('interface = "virtual"', f'interface = "{interface}"')
+    line = one_line(["run", str(write_config(tmp_path, text)), "-q"])
+    assert f"cannot open python-can interface '{interface}'" in line, line

@@ -33,6 +33,10 @@ for _msg in (r"(overflow|invalid value|divide by zero|underflow) encountered", r
 # Without a writable HOME, matplotlib logs two warnings (a failed mkdir, a temporary
 # cache folder it made instead) on every plot; the plot is drawn all the same.
 logging.getLogger("matplotlib").setLevel(logging.ERROR)
+# python-can logs its own lines beside the exception it raises (an interface that
+# cannot open, "VirtualBus was not properly shut down" from a bus's finaliser after a
+# failed run); the command's one line already says what went wrong.
+logging.getLogger("can").setLevel(logging.CRITICAL)
 
 #: A run that started but failed (diverged, safety stop, cannot write its log).
 EXIT_RUN_FAILED = 1
