@@ -77,6 +77,13 @@ def import_component(kind: str, type_name: str, target: str) -> Any:
     cannot be imported. A module not of this package (a user's) is imported with a
     bounded wait (:func:`_import_plugin`)."""
     module_name, _, attr = target.partition(":")
+    if not all(part.isidentifier() for part in module_name.split(".")):
+        # "./arm.py", "../pkg/arm", ".arm": a file path or a relative module, which
+        # importlib cannot take (nor could a worker process find it by that name)
+        raise ValueError(
+            f"{kind} type {type_name!r}: {module_name[:80]!r} is not a module name; give a module "
+            "importable from the Python path, 'mypkg.arm:MyArm' (PYTHONPATH=folder for a loose file)"
+        )
     try:
         own = module_name == "ffotsmc_cli" or module_name.startswith("ffotsmc_cli.")
         obj: Any = (

@@ -9,7 +9,10 @@ and what a new user sees (``--help`` summaries, the variants a config offers).
 
 from __future__ import annotations
 
+import os
 import socket
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -21,6 +24,13 @@ from ffotsmc_cli.cli import app
 runner = CliRunner()
 FIG3 = str(PAPER_FIG3)
 LONG = "a" * 300
+
+
+def cli_env(*args: str, cwd: Path, timeout: float = 300, **env: str) -> subprocess.CompletedProcess:
+    """``ffotsmc ARGS`` in a new process, with ``env`` added to the environment."""
+    full = dict(os.environ, PYTHONUNBUFFERED="1", COLUMNS="120", **env)
+    return subprocess.run([sys.executable, "-m", "ffotsmc_cli.cli", *args], cwd=cwd, env=full,
+                          capture_output=True, text=True, timeout=timeout)
 
 
 def one_line(args: list[str]) -> str:
@@ -282,3 +292,49 @@ def test_a_bus_that_cannot_open_is_one_line(tmp_path, interface):
     text = emulated_iiwa_text(0.1).replace('interface = "virtual"', f'interface = "{interface}"')
     line = one_line(["run", str(write_config(tmp_path, text)), "-q"])
     assert f"cannot open python-can interface '{interface}'" in line, line
+
+
+@pytest.mark.parametrize(
+    ("source", "plant_type", "words"),
+    [
+        ('raise RuntimeError("boom")', "badplug_raises:X", "RuntimeError: boom"),
+        ("def (", "badplug_syntax:X", "SyntaxError"),
+        ("import sys\nsys.exit(0)", "badplug_exits:X", "SystemExit: 0"),
+        ("", "./badplug_path.py:X", "is not a module name"),
+        ("", ".badplug_relative:X", "is not a module name"),
+    ],
+)
+def test_plugins_that_cannot_be_imported(tmp_path, source, plant_type, words):
+    """In a new process each (the module is imported once per process), with the folder
+    on PYTHONPATH as a user would put it."""
+    name = plant_type.lstrip("./").split(":")[0].removesuffix(".py")
+    (tmp_path / f"{name}.py").write_text(source + "\n")
+    proc = cli_env("validate", FIG3, "--set", f'plant.type="{plant_type}"', cwd=tmp_path, PYTHONPATH=str(tmp_path))
+    assert proc.returncode == 2 and proc.stdout == "", proc
+    assert len(proc.stderr.splitlines()) == 1 and words in proc.stderr, proc.stderr
+
+
+def test_scheduler_that_is_no_dask_scheduler(tmp_path):
+    """A string that is no address, and a port that answers HTTP: one line, exit 2, and
+    no results file (the scheduler is asked before --out is made)."""
+    import threading
+    from http.server import HTTPServer, SimpleHTTPRequestHandler
+
+    sweep = write_config(tmp_path, SWEEP.format(base=FIG3, axis="values = [6.0, 7.0]", samples=""), "s.toml")
+    out = tmp_path / "r.sqlite"
+    assert "cannot reach the Dask scheduler" in one_line(
+        ["sweep", "run", str(sweep), "--out", str(out), "--scheduler", "notanaddress"]
+    )
+    server = HTTPServer(("127.0.0.1", 0), SimpleHTTPRequestHandler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        proc = cli_env("sweep", "run", str(sweep), "--out", str(out), "--scheduler",
+                       f"tcp://127.0.0.1:{server.server_port}", cwd=tmp_path, timeout=120,
+                       FFOTSMC_CONNECT_TIMEOUT_S="3")
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert proc.returncode == 2 and len(proc.stderr.splitlines()) == 1, proc.stderr
+    assert proc.stderr.startswith("error: --scheduler: "), proc.stderr
+    assert not out.exists()
