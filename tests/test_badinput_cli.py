@@ -179,6 +179,8 @@ def test_outputs_that_cannot_be_written_are_refused_first(tmp_path):
         (["sweep", "run", str(sweep), "--out", str(tmp_path / "r.sqlite"), "--scheduler", ""],
          "error: --scheduler: empty"),
         (["tune", FIG3, "--trials", "1", "--out", str(UNWRITABLE / "t.toml")], "error: --out: "),
+        (["tune", FIG3, "--trials", "1", "--out", str(tmp_path / "t.toml"), "--storage",
+          f"sqlite:///{UNWRITABLE}/t.db"], "error: --storage: cannot open"),
         (["identify", FIG3, "--log-dir", str(a_file)], "error: --log-dir: "),
         (["identify", FIG3, "--out", str(UNWRITABLE / "id.toml")], "error: --out: "),
         (["identify", FIG3, "--pose-deg", "1e400"], "finite angles"),
@@ -221,7 +223,7 @@ def test_tune_below_the_start_up_trials_is_a_random_search(tmp_path):
     proc = cli("tune", FIG3, "--trials", "2", "--set", "run.duration_s=0.05", "--out", str(tmp_path / "t.toml"),
                "--storage", f"sqlite:///{tmp_path / 't.db'}", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert "warning: --trials 2 is within TPE's 10 random start-up trials" in proc.stderr
+    assert "warning: --trials 2 is within TPE's 10 random start-up trials: FFOTSMCSPO's is a random search" in proc.stderr
     assert "importance n/a (a random search: 2 trials)" in proc.stdout, proc.stdout
 
 

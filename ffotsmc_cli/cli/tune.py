@@ -106,12 +106,6 @@ def tune(  # noqa: PLR0913 - one option per knob of a tuning
     from ffotsmc_cli.tune.study import TPE_STARTUP_TRIALS
 
     random_search = trials <= TPE_STARTUP_TRIALS
-    if random_search:
-        typer.echo(
-            f"warning: --trials {trials} is within TPE's {TPE_STARTUP_TRIALS} random start-up trials: this is "
-            f"a random search (no importances; give --trials {TPE_STARTUP_TRIALS + 20} or more to tune)",
-            err=True,
-        )
     results: dict[str, Any] = {}
     for v in names:
         results[v] = _tune_one(
@@ -214,6 +208,14 @@ def _tune_one(  # noqa: PLR0913
         outcome = run_study(spec, jobs=jobs, scheduler=scheduler, on_trial=on_trial)
     except ConfigError as exc:
         raise fail(str(exc)) from None
+    if random_search:  # after the study opened: a bad --storage stays one line
+        from ffotsmc_cli.tune.study import TPE_STARTUP_TRIALS
+
+        typer.echo(
+            f"warning: --trials {trials} is within TPE's {TPE_STARTUP_TRIALS} random start-up trials: {variant}'s "
+            f"is a random search (no importances; give --trials {TPE_STARTUP_TRIALS + 20} or more to tune)",
+            err=True,
+        )
     st = outcome.study
     c = counts(st, trials)
     typer.echo(f"study      {study_name} in {storage}")
