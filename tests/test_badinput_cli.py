@@ -85,7 +85,8 @@ def test_file_names_too_long(tmp_path):
 
 
 def test_nul_byte_in_log_dir_is_refused_by_validate():
-    assert "log.dir: the path holds a NUL byte" in one_line(["validate", FIG3, "--set", 'log.dir="a\\u0000b"'])
+    line = one_line(["validate", FIG3, "--set", 'log.dir="a\\u0000b"'])
+    assert "log.dir: the path holds a NUL byte" in line
 
 
 @pytest.mark.parametrize(
@@ -137,7 +138,8 @@ def test_sweep_axes(tmp_path, axis, words):
 
 
 def test_tune_space_bound_is_no_boolean(tmp_path):
-    space = write_config(tmp_path, '[tune.space]\n"controller.eta" = { low = true, high = 2 }\n', "space.toml")
+    text = '[tune.space]\n"controller.eta" = { low = true, high = 2 }\n'
+    space = write_config(tmp_path, text, "space.toml")
     line = one_line(["tune", FIG3, "--space", str(space), "--trials", "1", "--out", str(tmp_path / "t.toml")])
     assert "low: Input should be a valid number" in line
 
@@ -220,10 +222,13 @@ def test_named_variants_are_listed_and_run(tmp_path):
 
 
 def test_tune_below_the_start_up_trials_is_a_random_search(tmp_path):
-    proc = cli("tune", FIG3, "--trials", "2", "--set", "run.duration_s=0.05", "--out", str(tmp_path / "t.toml"),
-               "--storage", f"sqlite:///{tmp_path / 't.db'}", cwd=tmp_path)
+    proc = cli(
+        "tune", FIG3, "--trials", "2", "--set", "run.duration_s=0.05", "--out", str(tmp_path / "t.toml"),
+        "--storage", f"sqlite:///{tmp_path / 't.db'}", cwd=tmp_path,
+    )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
-    assert "warning: --trials 2 is within TPE's 10 random start-up trials: FFOTSMCSPO's is a random search" in proc.stderr
+    warning = "warning: --trials 2 is within TPE's 10 random start-up trials: FFOTSMCSPO's is a random search"
+    assert warning in proc.stderr, proc.stderr
     assert "importance n/a (a random search: 2 trials)" in proc.stdout, proc.stdout
 
 
@@ -266,8 +271,10 @@ def test_crafted_inputs_metadata(tmp_path, inputs):
     from ffotsmc_cli.logs import JOINT_SIGNALS, LogWriter
 
     log = tmp_path / "crafted.mcap"
-    w = LogWriter(log, n_joints=1, with_ee=False, start_time_ns=0, config_text=PAPER_FIG3.read_text(),
-                  metadata={"name": "crafted", "variant": "FFOTSMCSPO", "sample_time_s": "0.002", "inputs": inputs})
+    meta = {"name": "crafted", "variant": "FFOTSMCSPO", "sample_time_s": "0.002", "inputs": inputs}
+    w = LogWriter(
+        log, n_joints=1, with_ee=False, start_time_ns=0, config_text=PAPER_FIG3.read_text(), metadata=meta
+    )
     for k in range(5):
         w.write(k, k * 0.002, tuple(np.zeros((len(JOINT_SIGNALS), 1))), None, None, 0.0, 0.0, 0.0, False)
     w.finish("completed")
@@ -277,7 +284,10 @@ def test_crafted_inputs_metadata(tmp_path, inputs):
 
 @pytest.mark.parametrize(
     ("rows", "words"),
-    [("0,0\n1e300,0\n", "the samples span 1e+300 s; at most 1e+06 s"), ("0,0\n1e-300,1\n0.002,0\n", "not finite")],
+    [
+        ("0,0\n1e300,0\n", "the samples span 1e+300 s; at most 1e+06 s"),
+        ("0,0\n1e-300,1\n0.002,0\n", "not finite"),
+    ],
 )
 def test_csv_trajectory_time_column(tmp_path, rows, words):
     (tmp_path / "traj.csv").write_text("t,x1\n" + rows)
@@ -311,7 +321,8 @@ def test_plugins_that_cannot_be_imported(tmp_path, source, plant_type, words):
     on PYTHONPATH as a user would put it."""
     name = plant_type.lstrip("./").split(":")[0].removesuffix(".py")
     (tmp_path / f"{name}.py").write_text(source + "\n")
-    proc = cli_env("validate", FIG3, "--set", f'plant.type="{plant_type}"', cwd=tmp_path, PYTHONPATH=str(tmp_path))
+    args = ("validate", FIG3, "--set", f'plant.type="{plant_type}"')
+    proc = cli_env(*args, cwd=tmp_path, PYTHONPATH=str(tmp_path))
     assert proc.returncode == 2 and proc.stdout == "", proc
     assert len(proc.stderr.splitlines()) == 1 and words in proc.stderr, proc.stderr
 

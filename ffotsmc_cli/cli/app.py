@@ -164,7 +164,8 @@ def _check_log_place(log: Path | None, log_dir: str) -> None:
 
     option, folder = ("--log", log.parent) if log is not None else ("log.dir", Path(log_dir))
     if folder.exists() and not folder.is_dir():
-        raise _fail(f"{option}: {folder} is not a folder" + (" (the config's [log] dir)" if log is None else ""))
+        where = " (the config's [log] dir)" if log is None else ""
+        raise _fail(f"{option}: {folder} is not a folder{where}")
     problem = folder_problem(folder)
     if problem is not None:
         raise _fail(f"{option}: {folder}: {problem}")

@@ -151,7 +151,8 @@ def sweep_report(
         except (ValueError, KeyError, TypeError, AttributeError, IndexError) as exc:
             # JSON of the file's own tables that is not what the sweep wrote (edited, damaged)
             why = " ".join(str(exc).split())[:120]
-            raise fail(f"{results}: a results file with damaged contents ({type(exc).__name__}: {why})") from None
+            what = f"{type(exc).__name__}: {why}"
+            raise fail(f"{results}: a results file with damaged contents ({what})") from None
         if out is None:
             typer.echo(text, nl=False)
         else:

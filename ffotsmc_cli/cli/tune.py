@@ -212,8 +212,9 @@ def _tune_one(  # noqa: PLR0913
         from ffotsmc_cli.tune.study import TPE_STARTUP_TRIALS
 
         typer.echo(
-            f"warning: --trials {trials} is within TPE's {TPE_STARTUP_TRIALS} random start-up trials: {variant}'s "
-            f"is a random search (no importances; give --trials {TPE_STARTUP_TRIALS + 20} or more to tune)",
+            f"warning: --trials {trials} is within TPE's {TPE_STARTUP_TRIALS} random start-up trials: "
+            f"{variant}'s is a random search (no importances; give --trials {TPE_STARTUP_TRIALS + 20} "
+            "or more to tune)",
             err=True,
         )
     st = outcome.study
@@ -265,7 +266,9 @@ def _tune_one(  # noqa: PLR0913
     return {"study": st, "best": best, "config": first, "wall_s": outcome.wall_s, "counts": c}
 
 
-def _comparison(path, exp, fixed, names, results, targets, fmt, jobs, random_search=False) -> None:  # noqa: ANN001, PLR0913
+def _comparison(  # noqa: PLR0913
+    path, exp, fixed, names, results, targets, fmt, jobs, random_search=False  # noqa: ANN001
+) -> None:
     """The tuning summary, then the MAE tables with the config's gains and tuned (below
     TPE's start-up trials: the best of a random search, and said so)."""
     from ffotsmc_cli.analysis.mae import build_table, mae_for_table, render

@@ -179,7 +179,9 @@ LIVE_FOXGLOVE_PORT = typer.Option(
 LIVE_GRPC_PORT = typer.Option(
     9876, "--grpc-port", min=1, max=65535, help="--serve/--spawn: gRPC port of the viewer."
 )
-LIVE_WEB_PORT = typer.Option(9090, "--web-port", min=1, max=65535, help="--serve: HTTP port of the web viewer.")
+LIVE_WEB_PORT = typer.Option(
+    9090, "--web-port", min=1, max=65535, help="--serve: HTTP port of the web viewer."
+)
 
 
 def check_bindable(port: int, option: str) -> None:
@@ -195,7 +197,8 @@ def check_bindable(port: int, option: str) -> None:
         try:
             s.bind(("127.0.0.1", port))
         except OSError as exc:
-            raise _fail(f"{option}: cannot listen on port {port} of 127.0.0.1: {exc.strerror or exc}") from None
+            why = exc.strerror or exc
+            raise _fail(f"{option}: cannot listen on port {port} of 127.0.0.1: {why}") from None
 
 
 class LiveSetup:

@@ -230,7 +230,9 @@ def check_reference_limits(
             )
 
 
-def validate_reference(exp: C.Experiment, chunks: Iterable[tuple[int, np.ndarray, np.ndarray, np.ndarray]]) -> None:
+def validate_reference(
+    exp: C.Experiment, chunks: Iterable[tuple[int, np.ndarray, np.ndarray, np.ndarray]]
+) -> None:
     """What ``validate`` checks of the sampled reference: the checks :func:`prepare`
     makes before a run. ``chunks``: (index of the first sample, x_d, xdot_d, xddot_d)
     in pieces, so that checking a long run never holds all of it. A lock-step plant

@@ -134,7 +134,8 @@ def _check_outputs(out: Path, keep_logs: str | Path | None, resume: bool, force:
     if out.is_dir():
         raise ConfigError(f"--out: {out} is a directory")
     if not resume and not force and (out.exists() or out.is_symlink()):
-        raise FileExistsError(17, "results file exists (--resume to continue it, --force to replace it)", str(out))
+        why = "results file exists (--resume to continue it, --force to replace it)"
+        raise FileExistsError(17, why, str(out))
     problem = folder_problem(out.parent)
     if problem is not None:
         raise ConfigError(f"--out: {out}: {problem}")

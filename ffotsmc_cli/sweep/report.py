@@ -265,6 +265,14 @@ def _machines(meta: dict[str, str]) -> list[tuple[str, dict[str, Any]]]:
 # --- rendering --------------------------------------------------------------------------
 
 
+def _cell(cells: dict[str, float | None], variant: str) -> str:
+    """A grid cell's MAE: a number, "failed" (did not complete) or "-" (no result yet)."""
+    if variant not in cells:
+        return "-"
+    x = cells[variant]
+    return "failed" if x is None else _g(x)
+
+
 def _value(v: Any) -> str:
     """A swept value as a table cell: a number in %g, anything else as TOML would write it."""
     if isinstance(v, float):
@@ -350,13 +358,15 @@ def render_report(rep: Report, fmt: str) -> str:
     else:
         out += ["Machine: not recorded (a results file from an older version)", ""]
     if rep.grid:
-        what = rep.rows[0] + f" ({rep.units[rep.rows[0]]})" if len(rep.rows) == 1 else "geometric mean over rows"
+        what = "geometric mean over rows"
+        if len(rep.rows) == 1:
+            what = f"{rep.rows[0]} ({rep.units[rep.rows[0]]})"
         heading(f"MAE against the swept values, one run per cell ({what}; failed: did not complete)")
         table(
             [*rep.grid_keys, *rep.variants],
             [
                 [_value(params.get(k)) for k in rep.grid_keys]
-                + [("failed" if cells[v] is None else _g(cells[v])) if v in cells else "-" for v in rep.variants]
+                + [_cell(cells, v) for v in rep.variants]
                 for params, cells in rep.grid
             ],
         )
@@ -572,7 +582,13 @@ def _title(fig: Any, text: str, width_in: float) -> None:
 
 
 def _grid_lines(
-    plt: Any, store: ResultStore, runs: list[dict], variants: list[str], rows: list[str], row: str | None, name: str
+    plt: Any,
+    store: ResultStore,
+    runs: list[dict],
+    variants: list[str],
+    rows: list[str],
+    row: str | None,
+    name: str,
 ) -> Any:
     """A grid of one swept key (or of keys swept together, or several axes not drawn as
     maps): the MAE of each variant against the cell, in the order of the points."""
@@ -587,8 +603,9 @@ def _grid_lines(
     ax.set_xticks(range(len(order)), labels, rotation=45 if len(order) > 6 else 0, fontsize=7)
     keys = ", ".join(next(iter(pts.values())).keys()) if pts else ""
     ax.set_xlabel(keys, fontsize=8)
-    unit = "" if row is None and len(rows) > 1 else f" ({'deg' if (row or rows[0]).startswith('joint') else 'mm'})"
-    ax.set_ylabel(f"MAE {row or (rows[0] if len(rows) == 1 else 'geometric mean over rows')}{unit}", fontsize=8)
+    shown = row or (rows[0] if len(rows) == 1 else None)
+    unit = "" if shown is None else f" ({'deg' if shown.startswith('joint') else 'mm'})"
+    ax.set_ylabel(f"MAE {shown or 'geometric mean over rows'}{unit}", fontsize=8)
     ax.legend(fontsize=7)
     _title(fig, f"MAE against the swept values, sweep {name}", fig.get_figwidth())
     return fig
