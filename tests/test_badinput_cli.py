@@ -351,3 +351,30 @@ def test_scheduler_that_is_no_dask_scheduler(tmp_path):
     assert proc.returncode == 2 and len(proc.stderr.splitlines()) == 1, proc.stderr
     assert proc.stderr.startswith("error: --scheduler: "), proc.stderr
     assert not out.exists()
+
+
+def test_a_long_grid_says_how_its_validation_goes(tmp_path, monkeypatch):
+    import ffotsmc_cli.sweep as sweep_module
+
+    monkeypatch.setattr(sweep_module, "VALIDATION_NOTE_POINTS", 2)  # the bound, lowered for a short grid
+    axis = "values = [6.0, 6.5, 7.0, 7.5]"
+    sweep = write_config(tmp_path, SWEEP.format(base=FIG3, axis=axis, samples=""), "s.toml")
+    res = runner.invoke(app, ["sweep", "run", str(sweep), "--out", str(tmp_path / "r.sqlite")])
+    assert res.exit_code == 0, res.output
+    assert "validating 4 points of s before the first run" in res.output
+    assert "validated 2 of 4 points" in res.output
+
+
+def test_a_decompression_bomb_is_named(tmp_path):
+    """A chunk that decompresses beyond its declared size: the log is read around it,
+    and info says what the chunk is (its memory was always bounded)."""
+    import lz4.frame
+
+    from test_log_badinput import _insert_chunk, write_log
+
+    good = tmp_path / "good.mcap"
+    write_log(good, samples=20)
+    bomb = tmp_path / "bomb.mcap"
+    bomb.write_bytes(_insert_chunk(good.read_bytes(), b"", lz4.frame.compress(bytes(1 << 20)), 1000))
+    res = runner.invoke(app, ["info", str(bomb)])
+    assert res.exit_code == 0 and "chunk decompresses to more than its declared 1000 bytes" in res.output

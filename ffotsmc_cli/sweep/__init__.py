@@ -160,9 +160,10 @@ def run_sweep(
 ) -> SweepOutcome:
     """Run every (point, variant) of ``sweep`` not yet in ``out``; see the module docstrings."""
     _check_outputs(Path(out), keep_logs, resume, force)  # before the points are validated
+    # a few lines on a long grid's validation, unless --quiet (progress=False)
+    plant_type = check_sweep(sweep, _validation_note(sweep) if progress is not False else None)
     if progress is None:
         progress = sys.stderr.isatty()
-    plant_type = check_sweep(sweep, _validation_note(sweep) if progress is not False else None)
     if scheduler:
         probe_scheduler(scheduler)  # a scheduler that does not answer: nothing is started
     points = sweep.points()
