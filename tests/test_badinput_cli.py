@@ -29,8 +29,14 @@ LONG = "a" * 300
 def cli_env(*args: str, cwd: Path, timeout: float = 300, **env: str) -> subprocess.CompletedProcess:
     """``ffotsmc ARGS`` in a new process, with ``env`` added to the environment."""
     full = dict(os.environ, PYTHONUNBUFFERED="1", COLUMNS="120", **env)
-    return subprocess.run([sys.executable, "-m", "ffotsmc_cli.cli", *args], cwd=cwd, env=full,
-                          capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "ffotsmc_cli.cli", *args],
+        cwd=cwd,
+        env=full,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def one_line(args: list[str]) -> str:
@@ -76,10 +82,13 @@ def test_file_names_too_long(tmp_path):
     assert "no config file can have this name" in one_line(["validate", str(tmp_path / f"{LONG}.toml")])
     line = one_line(["run", FIG3, "-q", "--log", str(tmp_path / f"{LONG}.mcap")])
     assert line.startswith("error: --log: ") and "at most 255" in line
-    bad = write_config(tmp_path, PAPER_FIG3.read_text().replace(
-        '[trajectory]\ntype = "constant"\nposition = 0.0',
-        f'[trajectory]\ntype = "csv"\nfile = "{LONG}.csv"',
-    ))
+    bad = write_config(
+        tmp_path,
+        PAPER_FIG3.read_text().replace(
+            '[trajectory]\ntype = "constant"\nposition = 0.0',
+            f'[trajectory]\ntype = "csv"\nfile = "{LONG}.csv"',
+        ),
+    )
     assert "trajectory" in one_line(["validate", str(bad)])
     assert "at most 128 characters" in one_line(["validate", FIG3, "--set", f"name={'n' * 300}"])
 
@@ -155,10 +164,15 @@ def test_validate_and_run_agree_on_the_samples_a_run_can_hold(tmp_path):
 def test_validate_checks_a_long_reference_in_pieces(tmp_path):
     """A limit crossed late in a long run is found at its own time (the reference is
     checked in pieces of 65,536 samples, never held whole)."""
-    text = PAPER_FIG3.read_text().replace(
-        '[trajectory]\ntype = "constant"\nposition = 0.0',
-        '[trajectory]\ntype = "sine"\namplitude = 0.1\nfrequency_hz = 0.001\n[limits]\nposition_max = 0.09',
-    ).replace("duration_s = 5.0", "duration_s = 400.0")
+    text = (
+        PAPER_FIG3.read_text()
+        .replace(
+            '[trajectory]\ntype = "constant"\nposition = 0.0',
+            '[trajectory]\ntype = "sine"\namplitude = 0.1\nfrequency_hz = 0.001\n'
+            "[limits]\nposition_max = 0.09",
+        )
+        .replace("duration_s = 5.0", "duration_s = 400.0")
+    )
     line = one_line(["validate", str(write_config(tmp_path, text))])
     assert "position" in line and "at t = 178." in line, line
 
@@ -174,15 +188,32 @@ def test_outputs_that_cannot_be_written_are_refused_first(tmp_path):
     cases = [
         (["sweep", "run", str(sweep), "--out", str(UNWRITABLE / "r.sqlite")], "error: --out: "),
         (["sweep", "run", str(sweep), "--out", str(a_file / "r.sqlite")], "is not a folder"),
-        (["sweep", "run", str(sweep), "--out", str(tmp_path / "r.sqlite"), "--keep-logs", str(a_file)],
-         "error: --keep-logs: "),
-        (["sweep", "run", str(sweep), "--out", str(tmp_path / "r.sqlite"), "--keep-logs", str(UNWRITABLE)],
-         "error: --keep-logs: "),
-        (["sweep", "run", str(sweep), "--out", str(tmp_path / "r.sqlite"), "--scheduler", ""],
-         "error: --scheduler: empty"),
+        (
+            ["sweep", "run", str(sweep), "--out", str(tmp_path / "r.sqlite"), "--keep-logs", str(a_file)],
+            "error: --keep-logs: ",
+        ),
+        (
+            ["sweep", "run", str(sweep), "--out", str(tmp_path / "r.sqlite"), "--keep-logs", str(UNWRITABLE)],
+            "error: --keep-logs: ",
+        ),
+        (
+            ["sweep", "run", str(sweep), "--out", str(tmp_path / "r.sqlite"), "--scheduler", ""],
+            "error: --scheduler: empty",
+        ),
         (["tune", FIG3, "--trials", "1", "--out", str(UNWRITABLE / "t.toml")], "error: --out: "),
-        (["tune", FIG3, "--trials", "1", "--out", str(tmp_path / "t.toml"), "--storage",
-          f"sqlite:///{UNWRITABLE}/t.db"], "error: --storage: cannot open"),
+        (
+            [
+                "tune",
+                FIG3,
+                "--trials",
+                "1",
+                "--out",
+                str(tmp_path / "t.toml"),
+                "--storage",
+                f"sqlite:///{UNWRITABLE}/t.db",
+            ],
+            "error: --storage: cannot open",
+        ),
         (["identify", FIG3, "--log-dir", str(a_file)], "error: --log-dir: "),
         (["identify", FIG3, "--out", str(UNWRITABLE / "id.toml")], "error: --out: "),
         (["identify", FIG3, "--pose-deg", "1e400"], "finite angles"),
@@ -215,8 +246,20 @@ def test_named_variants_are_listed_and_run(tmp_path):
     assert res.exit_code == 0 and "--variant also slow, fast" in res.output, res.output
     line = one_line(["run", str(cfg), "-q", "--variant", "nope"])
     assert "slow, fast" in line, line
-    res = runner.invoke(app, ["run", str(cfg), "-q", "--variant", "fast", "--set", "run.duration_s=0.05",
-                              "--log", str(tmp_path / "fast.mcap")])
+    res = runner.invoke(
+        app,
+        [
+            "run",
+            str(cfg),
+            "-q",
+            "--variant",
+            "fast",
+            "--set",
+            "run.duration_s=0.05",
+            "--log",
+            str(tmp_path / "fast.mcap"),
+        ],
+    )
     assert res.exit_code == 0 and "(fast)" in res.output, res.output
     assert "[controller.orders.NAME]" in " ".join(runner.invoke(app, ["run", "--help"]).output.split())
 
@@ -342,9 +385,18 @@ def test_scheduler_that_is_no_dask_scheduler(tmp_path):
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
     try:
-        proc = cli_env("sweep", "run", str(sweep), "--out", str(out), "--scheduler",
-                       f"tcp://127.0.0.1:{server.server_port}", cwd=tmp_path, timeout=120,
-                       FFOTSMC_CONNECT_TIMEOUT_S="3")
+        proc = cli_env(
+            "sweep",
+            "run",
+            str(sweep),
+            "--out",
+            str(out),
+            "--scheduler",
+            f"tcp://127.0.0.1:{server.server_port}",
+            cwd=tmp_path,
+            timeout=120,
+            FFOTSMC_CONNECT_TIMEOUT_S="3",
+        )
     finally:
         server.shutdown()
         server.server_close()

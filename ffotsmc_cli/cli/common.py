@@ -16,7 +16,7 @@ from typing import Any
 
 import typer
 from typer.core import TyperGroup
-from typer.models import ArgumentInfo, OptionInfo
+from typer.models import ArgumentInfo
 
 from ffotsmc_cli.files import path_problem, shown_path
 

@@ -267,8 +267,8 @@ def _tune_one(  # noqa: PLR0913
 
 
 def _comparison(  # noqa: PLR0913
-    path, exp, fixed, names, results, targets, fmt, jobs, random_search=False  # noqa: ANN001
-) -> None:
+    path, exp, fixed, names, results, targets, fmt, jobs, random_search=False
+) -> None:  # noqa: ANN001  # fmt: skip
     """The tuning summary, then the MAE tables with the config's gains and tuned (below
     TPE's start-up trials: the best of a random search, and said so)."""
     from ffotsmc_cli.analysis.mae import build_table, mae_for_table, render

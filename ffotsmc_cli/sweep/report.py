@@ -365,8 +365,7 @@ def render_report(rep: Report, fmt: str) -> str:
         table(
             [*rep.grid_keys, *rep.variants],
             [
-                [_value(params.get(k)) for k in rep.grid_keys]
-                + [_cell(cells, v) for v in rep.variants]
+                [_value(params.get(k)) for k in rep.grid_keys] + [_cell(cells, v) for v in rep.variants]
                 for params, cells in rep.grid
             ],
         )
