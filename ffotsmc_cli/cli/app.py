@@ -414,8 +414,10 @@ def validate(
             traj = make_trajectory(exp)
             make_controller(exp)
             # Every sample against [limits], the plant's joint limits and a wall-clock arm's safety.
-            h = exp.run.sample_time_s
-            validate_reference(exp, reference_chunks(traj, planned_samples(exp, traj), h))
+            h, planned = exp.run.sample_time_s, planned_samples(exp, traj)
+            if planned >= 1_000_000:  # some seconds per million samples: say what is going on
+                typer.echo(f"checking {planned} samples of {path} against the limits", err=True)
+            validate_reference(exp, reference_chunks(traj, planned, h))
         except ConfigError as exc:
             typer.echo(f"error: {_with_path(path, exc)}", err=True)
             bad += 1
