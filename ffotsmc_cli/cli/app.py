@@ -220,7 +220,9 @@ def _run_loaded(path, exp, text, variant, log, quiet, dry_run, gui, force, live_
 @app.command()
 def compare(
     inputs: list[str] = typer.Argument(
-        ..., help="One experiment config, several (one column each, by variant), or finished .mcap logs."
+        ...,
+        help="One experiment config, several (one column each, by variant), finished .mcap logs, "
+        "or the log folder of a finished compare --repeats.",
     ),
     variants: str | None = typer.Option(
         None,
@@ -257,6 +259,14 @@ def compare(
     hf_cutoff: float = typer.Option(
         20.0, "--hf-cutoff", help="Hz above which torque power counts as chattering (chattering_hf)."
     ),
+    repeats: int | None = typer.Option(
+        None,
+        "--repeats",
+        help="Run every variant N times, each repeat from a start within one encoder count of the "
+        "config's (the same for every variant): per cell the median and its 95 % interval, per row "
+        "how often each variant is best and the paper's order holds. One config only.",
+    ),
+    repeat_seed: int = typer.Option(0, "--repeat-seed", help="Seed of the repeats' starts."),
 ) -> None:
     """MAE table (eq. (37)) of several variants on one config, of several configs, or of finished logs;
     with --metrics, also chattering, control effort, peak error, settling and rise time."""
@@ -275,10 +285,27 @@ def compare(
         raise _fail(str(exc)) from None
     chosen = _metrics_arg(metrics, band, hf_cutoff)
     mae_only = chosen == ["mae"]  # the MAE table alone, exactly as without --metrics
+    if repeats is not None:
+        from ffotsmc_cli.cli.compare_repeats import compare_repeats
+
+        live_asked = spawn or connect is not None or serve or save is not None
+        if len(inputs) != 1 or inputs[0].endswith(".mcap"):
+            raise _fail("--repeats: takes one experiment config (repeats are runs, not finished logs)")
+        path, exp, _ = _load(inputs[0], sets)
+        compare_repeats(path, exp, _variants_arg(variants, exp), sets, repeats, repeat_seed, chosen, fmt,
+                        out, log_dir, jobs, plot, quiet, band, hf_cutoff, live_asked, _emit)  # fmt: skip
+        return
 
     def shown(table) -> str:  # noqa: ANN001 - a MaeTable, or the metrics' Report
         return render(table, fmt) if mae_only else M.render_report(table, fmt)
 
+    if len(inputs) == 1 and Path(inputs[0]).is_dir() and repeats is None:
+        from ffotsmc_cli.cli.compare_repeats import compare_folder
+
+        if sets:
+            raise _fail("--set: only for a config; finished logs cannot be changed")
+        compare_folder(Path(inputs[0]), chosen, fmt, out, band, hf_cutoff, _emit)
+        return
     logs = [i for i in inputs if i.endswith(".mcap")]
     if logs and len(logs) != len(inputs):
         raise _fail("compare takes configs or .mcap logs, not both")
