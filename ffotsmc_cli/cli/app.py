@@ -460,8 +460,17 @@ def validate(
 
 def _named_variants(exp) -> str:  # noqa: ANN001
     """The config's own sets of orders, ``--variant NAME``: "; --variant also a, b"."""
-    orders = getattr(exp.controller, "orders", None) or {}
-    return f"; --variant also {', '.join(orders)}" if orders else ""
+    own = _own_orders(getattr(exp.controller, "orders", None) or {})
+    return f"; --variant also {', '.join(own)}" if own else ""
+
+
+def _own_orders(orders: dict) -> list[str]:
+    """The names of ``[controller.orders.NAME]`` that are variants of their own (not one
+    of the paper's five given other orders)."""
+    from ffotsmc_cli.control.controller import PAPER_ORDER
+
+    paper = {v.lower() for v in PAPER_ORDER}
+    return [name for name in orders if name.lower() not in paper]
 
 
 @app.command()
@@ -483,8 +492,9 @@ def configs() -> None:
             mark = " (default)" if name == DEFAULT_CONFIG else ""
             typer.echo(f"  {name}{mark}\n      {path}\n      {desc.strip().splitlines()[0] if desc else ''}")
             orders = doc.get("controller", {}).get("orders", {}) if desc != "(unreadable)" else {}
-            if isinstance(orders, dict) and orders:
-                typer.echo(f"      --variant also {', '.join(orders)} ([controller.orders.NAME])")
+            own = _own_orders(orders) if isinstance(orders, dict) else []
+            if own:
+                typer.echo(f"      --variant also {', '.join(own)} ([controller.orders.NAME])")
 
 
 @app.callback(invoke_without_command=True)
