@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 
 from ffotsmc_cli import __version__
-from ffotsmc_cli.cli.common import EXIT_BAD_INPUT, EXIT_RUN_FAILED, SET_HELP
+from ffotsmc_cli.cli.common import EXIT_BAD_INPUT, EXIT_RUN_FAILED, SET_HELP, OneLineGroup, checked_paths
 from ffotsmc_cli.cli.common import fail as _fail
 from ffotsmc_cli.cli.common import load as _load
 from ffotsmc_cli.cli.common import with_path as _with_path
@@ -16,6 +16,7 @@ from ffotsmc_cli.cli import view as _view
 
 app = typer.Typer(
     name="ffotsmc",
+    cls=OneLineGroup,
     help="Run, log and compare the paper's SPO sliding-mode controllers at 2 ms.",
     no_args_is_help=True,
     add_completion=False,
@@ -58,8 +59,9 @@ def run(
     ),
     log: Path | None = typer.Option(None, "--log", help="Write the MCAP log here."),
     variant: str | None = typer.Option(None, "--variant", help=(
-            "Run this controller instead of the config's own: a variant (the five, or one of "
-            "the config's [controller.orders.NAME]), PID or ADRC."
+            "Run this controller instead of the config's own: SMCSPO, TSMCSPO, FOSMCSPO, "
+            "FOTSMCSPO, FFOTSMCSPO, a NAME of the config's [controller.orders.NAME] "
+            "(`ffotsmc validate` lists them), PID or ADRC."
         ),),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     dry_run: bool = typer.Option(
@@ -156,6 +158,19 @@ def _say_provenance_differences(logged) -> None:  # noqa: ANN001
         typer.echo(f"machine differs: {printable(line)}", err=True)
 
 
+def _check_log_place(log: Path | None, log_dir: str) -> None:
+    """Where the log goes, before the run: the option or config key at fault named."""
+    from ffotsmc_cli.files import folder_problem
+
+    option, folder = ("--log", log.parent) if log is not None else ("log.dir", Path(log_dir))
+    if folder.exists() and not folder.is_dir():
+        where = " (the config's [log] dir)" if log is None else ""
+        raise _fail(f"{option}: {folder} is not a folder{where}")
+    problem = folder_problem(folder)
+    if problem is not None:
+        raise _fail(f"{option}: {folder}: {problem}")
+
+
 def _run_loaded(path, exp, text, variant, log, quiet, dry_run, gui, force, live_options) -> None:  # noqa: ANN001, PLR0913
     from ffotsmc_cli.config import ConfigError
     from ffotsmc_cli.run import run_experiment
@@ -166,6 +181,7 @@ def _run_loaded(path, exp, text, variant, log, quiet, dry_run, gui, force, live_
             variant = resolve(exp, variant)[1]
         except ConfigError as exc:
             raise _fail(f"--variant: {exc}") from None
+    _check_log_place(log, exp.log.dir)
     if gui:
         if exp.plant.type != "pybullet":
             raise _fail('--gui: only for plant.type = "pybullet"')
@@ -415,7 +431,7 @@ def validate(
     except ConfigError as exc:
         raise _fail(str(exc)) from None
     from ffotsmc_cli.run.controllers import make_controller, own_label
-    from ffotsmc_cli.run.setup import make_trajectory, planned_samples, sample_reference
+    from ffotsmc_cli.run.setup import make_trajectory, planned_samples, reference_chunks
 
     bad = 0
     for c in configs:
@@ -425,8 +441,10 @@ def validate(
             traj = make_trajectory(exp)
             make_controller(exp)
             # Every sample against [limits], the plant's joint limits and a wall-clock arm's safety.
-            h = exp.run.sample_time_s
-            validate_reference(exp, *sample_reference(traj, planned_samples(exp, traj), h))
+            h, planned = exp.run.sample_time_s, planned_samples(exp, traj)
+            if planned >= 1_000_000:  # some seconds per million samples: say what is going on
+                typer.echo(f"checking {planned} samples of {path} against the limits", err=True)
+            validate_reference(exp, reference_chunks(traj, planned, h))
         except ConfigError as exc:
             typer.echo(f"error: {_with_path(path, exc)}", err=True)
             bad += 1
@@ -434,10 +452,25 @@ def validate(
         typer.echo(
             f"ok: {path} ({exp.name}, {exp.plant.type}, "
             f"{exp.n_joints} joint{'' if exp.n_joints == 1 else 's'}, "
-            f"controller {own_label(exp)})"
+            f"controller {own_label(exp)}{_named_variants(exp)})"
         )
     if bad:
         raise typer.Exit(EXIT_BAD_INPUT)
+
+
+def _named_variants(exp) -> str:  # noqa: ANN001
+    """The config's own sets of orders, ``--variant NAME``: "; --variant also a, b"."""
+    own = _own_orders(getattr(exp.controller, "orders", None) or {})
+    return f"; --variant also {', '.join(own)}" if own else ""
+
+
+def _own_orders(orders: dict) -> list[str]:
+    """The names of ``[controller.orders.NAME]`` that are variants of their own (not one
+    of the paper's five given other orders)."""
+    from ffotsmc_cli.control.controller import PAPER_ORDER
+
+    paper = {v.lower() for v in PAPER_ORDER}
+    return [name for name in orders if name.lower() not in paper]
 
 
 @app.command()
@@ -458,6 +491,10 @@ def configs() -> None:
                 desc = "(unreadable)"
             mark = " (default)" if name == DEFAULT_CONFIG else ""
             typer.echo(f"  {name}{mark}\n      {path}\n      {desc.strip().splitlines()[0] if desc else ''}")
+            orders = doc.get("controller", {}).get("orders", {}) if desc != "(unreadable)" else {}
+            own = _own_orders(orders) if isinstance(orders, dict) else []
+            if own:
+                typer.echo(f"      --variant also {', '.join(own)} ([controller.orders.NAME])")
 
 
 @app.callback(invoke_without_command=True)
@@ -476,8 +513,32 @@ def _register_commands() -> None:
 
     for module in (identify, init, emulate, view, export, sweep, tune):
         module.register(app)
-    for command in app.registered_commands:
+    commands = list(app.registered_commands)
+    for group in app.registered_groups:
+        commands += group.typer_instance.registered_commands
+    for command in commands:
         _plain_metavars(command.callback)
+        if command.short_help is None and command.callback.__doc__:
+            command.short_help = _summary(command.callback.__doc__)
+        command.callback = checked_paths(command.callback)
+
+
+#: Words ending in a full stop that end no sentence ("MAE table (eq. (37))").
+_ABBREVIATIONS = ("eq.", "eqs.", "e.g.", "i.e.", "cf.", "vs.", "(eq.", "(eqs.", "(e.g.", "(i.e.")
+
+
+def _summary(doc: str, limit: int = 60) -> str:
+    """A command's line in ``ffotsmc --help``: its first sentence, cut at a word with
+    "..." if longer than ``limit`` (click cuts at the first full stop, "eq." too)."""
+    words = doc.strip().split("\n\n", 1)[0].split()
+    for i, word in enumerate(words):
+        if word.endswith(".") and word.lower() not in _ABBREVIATIONS:
+            words = words[: i + 1]
+            break
+    text = " ".join(words)
+    if len(text) <= limit:
+        return text
+    return text[: limit - 3].rsplit(" ", 1)[0].rstrip(",;:(") + "..."
 
 
 #: How a value reads in help, by the parameter's annotation (typer's default is <str>).

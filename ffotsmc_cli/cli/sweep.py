@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 from typer.core import TyperGroup
 
-from ffotsmc_cli.cli.common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_RUN_FAILED, fail
+from ffotsmc_cli.cli.common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_RUN_FAILED, check_scheduler, fail
 
 
 class _RunByDefault(TyperGroup):
@@ -71,6 +71,7 @@ def sweep_run(
         raise fail("--resume and --force: choose one")
     if scheduler is not None and jobs is not None:
         raise fail("--jobs is for the local pool; a Dask cluster has its own workers")
+    check_scheduler(scheduler)
     try:
         check_jobs(jobs)
         sweep = load_sweep(resolve_config(sweep_file))
@@ -161,9 +162,14 @@ def sweep_report(
     try:
         try:
             rep = build_report(store, metric)
-        except ValueError as exc:
-            raise fail(str(exc)) from None
-        text = render_report(rep, fmt)
+            text = render_report(rep, fmt)
+        except (ValueError, KeyError, TypeError, AttributeError, IndexError) as exc:
+            if isinstance(exc, ValueError) and str(exc).startswith("--metric"):
+                raise fail(str(exc)) from None
+            # JSON of the file's own tables that is not what the sweep wrote (edited, damaged)
+            why = " ".join(str(exc).split())[:120]
+            what = f"{type(exc).__name__}: {why}"
+            raise fail(f"{results}: a results file with damaged contents ({what})") from None
         if out is None:
             typer.echo(text, nl=False)
         else:

@@ -102,6 +102,10 @@ class Report:
     #: (when, provenance) of the machine that wrote the results: "created", then one
     #: entry per resume on a machine that differed (logs/provenance.py)
     machines: list[tuple[str, dict[str, Any]]] = field(default_factory=list)
+    #: A grid sweep: its swept keys, and per point (its values, variant -> the MAE,
+    #: geometric mean over rows if several; None: did not complete; absent: no result)
+    grid_keys: list[str] = field(default_factory=list)
+    grid: list[tuple[dict[str, Any], dict[str, float | None]]] = field(default_factory=list)
     #: The quantity reported: "mae" or another metric of ``analysis/metrics.py``.
     metric: str = "mae"
     #: variant -> drawn value -> (n, Spearman rho, low, high): random numeric axes only
@@ -259,6 +263,19 @@ def build_report(store: ResultStore, metric: str = "mae") -> Report:
             + ", ".join(f"{v} {k}" for v, k in losses.items() if k)
             + "): each loses its paired comparisons and ranks last at its point"
         )
+    grid_keys: list[str] = []
+    grid: list[tuple[dict[str, Any], dict[str, float | None]]] = []
+    if _is_grid(meta):
+        pts = {p["point"]: p["params"] for p in store.points()}
+        grid_keys = list(next(iter(pts.values())).keys()) if pts else []
+        score = {(run["point"], run["variant"]): run for run in runs}
+        for p, params in sorted(pts.items()):
+            cells: dict[str, float | None] = {}
+            for v in variants:
+                run = score.get((p, v))
+                if run is not None:
+                    cells[v] = _score(run["mae"], rows, None) if run["status"] == "completed" else None
+            grid.append((params, cells))
     return Report(
         meta.get("name", "?"),
         variants,
@@ -277,6 +294,8 @@ def build_report(store: ResultStore, metric: str = "mae") -> Report:
         losses=losses,
         share_label="share of designed cells" if _is_grid(meta) else "share of points",
         machines=_machines(meta),
+        grid_keys=grid_keys,
+        grid=grid,
         metric=metric,
         correlations=_correlations(store, meta, runs, variants, rows),
     )
@@ -361,6 +380,21 @@ def _machines(meta: dict[str, str]) -> list[tuple[str, dict[str, Any]]]:
 # --- rendering --------------------------------------------------------------------------
 
 
+def _cell(cells: dict[str, float | None], variant: str) -> str:
+    """A grid cell's MAE: a number, "failed" (did not complete) or "-" (no result yet)."""
+    if variant not in cells:
+        return "-"
+    x = cells[variant]
+    return "failed" if x is None else _g(x)
+
+
+def _value(v: Any) -> str:
+    """A swept value as a table cell: a number in %g, anything else as TOML would write it."""
+    if isinstance(v, float):
+        return f"{v:g}"
+    return json.dumps(v) if not isinstance(v, str) else v
+
+
 def _g(v: float) -> str:
     if not math.isfinite(v):
         return "-"
@@ -438,7 +472,22 @@ def render_report(rep: Report, fmt: str) -> str:
             table(["item", "value"], [[k, v] for k, v in provenance_rows(prov)])
     else:
         out += ["Machine: not recorded (a results file from an older version)", ""]
-    heading(f"Median {rep.quantity} [95 % bootstrap interval] over each variant's completed runs (n)")
+    if rep.grid:
+        what = "geometric mean over rows"
+        if len(rep.rows) == 1:
+            what = f"{rep.rows[0]} ({rep.units[rep.rows[0]]})"
+        heading(
+            f"{rep.quantity} against the swept values, one run per cell ({what}; failed: did not complete)"
+        )
+        table(
+            [*rep.grid_keys, *rep.variants],
+            [
+                [_value(params.get(k)) for k in rep.grid_keys] + [_cell(cells, v) for v in rep.variants]
+                for params, cells in rep.grid
+            ],
+        )
+    over = "the grid's cells (designed, not random draws)" if rep.grid else "each variant's completed runs"
+    heading(f"Median {rep.quantity} [95 % bootstrap interval] over {over} (n)")
     median_table(rep.medians)
     n_common = next((m[r][0] for m in rep.common_medians.values() for r in rep.rows), 0)
     heading(
@@ -502,7 +551,7 @@ def _as_json(rep: Report) -> dict[str, Any]:
     def num(v: float) -> float | None:
         return v if math.isfinite(v) else None
 
-    return {
+    out = {
         "name": rep.name,
         "points": rep.n_points,
         "variants": rep.variants,
@@ -569,6 +618,12 @@ def _as_json(rep: Report) -> dict[str, Any]:
         },
         "notes": rep.notes,
     }
+    if rep.grid:
+        out["grid"] = [
+            {"values": params, "mae": {v: (None if x is None else num(x)) for v, x in cells.items()}}
+            for params, cells in rep.grid
+        ]
+    return out
 
 
 def _as_csv(rep: Report) -> str:
@@ -615,10 +670,12 @@ def plot_report(
     rows = _ordered_rows({k for r in runs for k in r["mae"]})
     if row is not None and row not in rows:
         raise ValueError(f"--row: {row!r} is not a row of this sweep ({', '.join(rows)})")
+    quantity = "MAE" if metric == "mae" else metric
     if len(grid_axes) == 2 and int(meta.get("samples", "1")) == 1:
         fig = _grid_maps(plt, store, runs, variants, rows, row, grid_axes)
+    elif _is_grid(meta):
+        fig = _grid_lines(plt, store, runs, variants, rows, row, meta.get("name", ""), quantity)
     else:
-        quantity = "MAE" if metric == "mae" else metric
         shown = rows if row is None else [row]
         fig = _distributions(plt, runs, variants, shown, meta.get("name", ""), quantity)
     try:
@@ -658,8 +715,48 @@ def _distributions(
         ax.set_title(f"{r} ({'deg' if r.startswith('joint') else 'mm'})", fontsize=9)
     for ax in list(axes.flat)[len(rows) :]:
         ax.set_visible(False)
-    fig.suptitle(f"{quantity} per variant over the sweep {name}", fontsize=10)
+    _title(fig, f"{quantity} per variant over the sweep {name}", 3.2 * ncol)
+    return fig
+
+
+def _title(fig: Any, text: str, width_in: float) -> None:
+    """A figure title wrapped to the figure's width (a long sweep name is never clipped)."""
+    import textwrap
+
+    fig.suptitle(textwrap.fill(text, max(20, int(width_in * 12))), fontsize=10)
     fig.tight_layout()
+
+
+def _grid_lines(
+    plt: Any,
+    store: ResultStore,
+    runs: list[dict],
+    variants: list[str],
+    rows: list[str],
+    row: str | None,
+    name: str,
+    quantity: str = "MAE",
+) -> Any:
+    """A grid of one swept key (or of keys swept together, or several axes not drawn as
+    maps): the quantity of each variant against the cell, in the order of the points."""
+    pts = {p["point"]: p["params"] for p in store.points()}
+    order = sorted(pts)
+    labels = [", ".join(_value(v) for v in pts[p].values()) for p in order]
+    score = {(r["point"], r["variant"]): _score(r["mae"], rows, row) for r in runs}
+    fig, ax = plt.subplots(figsize=(max(5.0, 0.5 * len(order) + 2), 3.6))
+    for v in variants:
+        ax.plot(range(len(order)), [score.get((p, v), math.nan) for p in order], marker="o", label=v)
+    ax.set_yscale("log")
+    ax.set_xticks(range(len(order)), labels, rotation=45 if len(order) > 6 else 0, fontsize=7)
+    keys = ", ".join(next(iter(pts.values())).keys()) if pts else ""
+    ax.set_xlabel(keys, fontsize=8)
+    shown = row or (rows[0] if len(rows) == 1 else None)
+    unit = ""
+    if shown is not None and quantity == "MAE":
+        unit = f" ({'deg' if shown.startswith('joint') else 'mm'})"
+    ax.set_ylabel(f"{quantity} {shown or 'geometric mean over rows'}{unit}", fontsize=8)
+    ax.legend(fontsize=7)
+    _title(fig, f"{quantity} against the swept values, sweep {name}", fig.get_figwidth())
     return fig
 
 
