@@ -37,12 +37,13 @@ from __future__ import annotations
 import hashlib
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, field_validator, model_validator
 
 from ffotsmc_cli.config.overrides import Override, check_key
 from ffotsmc_cli.config.types import ConfigError
@@ -89,23 +90,29 @@ class GridAxis(_Axis):
     values: list[Any] = Field(min_length=1)
 
 
+#: A number, never a boolean (``low = true`` is no bound).
+Number = Annotated[float, Strict()]
+
+
 class UniformAxis(_Axis):
     distribution: Literal["uniform"]
-    low: float
-    high: float
+    low: Number
+    high: Number
     seed: int | None = Field(None, ge=0)
 
     @model_validator(mode="after")
     def _order(self) -> UniformAxis:
         if not self.low < self.high:
             raise ValueError(f"low must be below high, given low = {self.low}, high = {self.high}")
+        if not math.isfinite(self.high - self.low):  # numpy cannot draw from it
+            raise ValueError(f"high - low overflows, given low = {self.low}, high = {self.high}")
         return self
 
 
 class NormalAxis(_Axis):
     distribution: Literal["normal"]
-    mean: float
-    std: float = Field(gt=0)
+    mean: Number
+    std: Number = Field(gt=0)
     seed: int | None = Field(None, ge=0)
 
 
@@ -113,8 +120,8 @@ class LognormalAxis(_Axis):
     """exp(N(mean, sigma^2)), as numpy's ``lognormal(mean, sigma)``: the median is exp(mean)."""
 
     distribution: Literal["lognormal"]
-    mean: float
-    sigma: float = Field(gt=0)
+    mean: Number
+    sigma: Number = Field(gt=0)
     seed: int | None = Field(None, ge=0)
 
 
@@ -359,11 +366,12 @@ def load_sweep(path: str | Path) -> Sweep:
     return sweep
 
 
-def check_sweep(sweep: Sweep) -> str:
+def check_sweep(sweep: Sweep, on_point: Callable[[int], None] | None = None) -> str:
     """Validate the base config at every point before anything runs (one line on failure).
 
     Returns the plant type. A wall-clock (hardware) plant is refused: a sweep runs
     hundreds of experiments, in parallel, which one real arm cannot do.
+    ``on_point(i)`` is called after the i-th point is validated (progress).
     """
     from ffotsmc_cli.config.experiment import load_experiment
     from ffotsmc_cli.plants.base import plant_class
@@ -371,7 +379,7 @@ def check_sweep(sweep: Sweep) -> str:
     from ffotsmc_cli.run.setup import make_trajectory
 
     plant_type = ""
-    for point in sweep.points():
+    for i, point in enumerate(sweep.points()):
         try:
             exp, _ = load_experiment(sweep.base, point.overrides)
             make_trajectory(exp)
@@ -390,4 +398,6 @@ def check_sweep(sweep: Sweep) -> str:
                 )
         except ValueError as exc:
             raise ConfigError(f"{sweep.path}: plant.type: {exc}") from None
+        if on_point is not None:
+            on_point(i)
     return plant_type
