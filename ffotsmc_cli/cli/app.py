@@ -508,10 +508,10 @@ def _main(
 
 def _register_commands() -> None:
     """Commands that live in modules of their own: identify, init, emulate, info, replay, export,
-    sweep, tune."""
-    from ffotsmc_cli.cli import emulate, export, identify, init, sweep, tune, view
+    sweep, tune, reproduce, report."""
+    from ffotsmc_cli.cli import emulate, export, identify, init, reproduce, sweep, tune, view
 
-    for module in (identify, init, emulate, view, export, sweep, tune):
+    for module in (identify, init, emulate, view, export, sweep, tune, reproduce):
         module.register(app)
     commands = list(app.registered_commands)
     for group in app.registered_groups:
