@@ -212,15 +212,6 @@ def _tune_one(  # noqa: PLR0913
         outcome = run_study(spec, jobs=jobs, scheduler=scheduler, on_trial=on_trial)
     except ConfigError as exc:
         raise fail(str(exc)) from None
-    if random_search:  # after the study opened: a bad --storage stays one line
-        from ffotsmc_cli.tune.study import TPE_STARTUP_TRIALS
-
-        typer.echo(
-            f"warning: --trials {trials} is within TPE's {TPE_STARTUP_TRIALS} random start-up trials: "
-            f"{variant}'s is a random search (no importances; give --trials {TPE_STARTUP_TRIALS + 20} "
-            "or more to tune)",
-            err=True,
-        )
     st = outcome.study
     c = counts(st, trials)
     typer.echo(f"study      {study_name} in {storage}")
@@ -238,6 +229,15 @@ def _tune_one(  # noqa: PLR0913
         )
     if outcome.lost:
         raise fail(f"{variant}: {outcome.lost}; run the same command again to continue", EXIT_RUN_FAILED)
+    if random_search:  # with a result: a bad input, a stop or a lost cluster stays one line
+        from ffotsmc_cli.tune.study import TPE_STARTUP_TRIALS
+
+        typer.echo(
+            f"warning: --trials {trials} is within TPE's {TPE_STARTUP_TRIALS} random start-up trials: "
+            f"{variant}'s is a random search (no importances; give --trials {TPE_STARTUP_TRIALS + 20} "
+            "or more to tune)",
+            err=True,
+        )
     first = next((t for t in st.trials if t.user_attrs.get("origin") == "config"), None)
     if first is not None:
         value = f"{first.value:.6g}" if first.value is not None else first.user_attrs.get("outcome")
