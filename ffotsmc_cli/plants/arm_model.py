@@ -511,10 +511,30 @@ class SimulatedArm(Plant):
     def apply(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
         """Limit ``tau``, advance one period with it held, sample the sensors; return
         the torque applied (valid until the next call)."""
-        applied = self._actuate(tau)
+        applied = self.actuate(tau)
         q, ee = self._advance(self._tau_joint)
-        self._sample(q, ee)
+        self.sampled(q, ee)
         return applied
+
+    # The two halves of apply() around the engine's period, for a loop that steps
+    # the engines of many arms at once (``run/batch.py``): ``actuate``, then the
+    # engine holds ``joint_torque`` over one period, then ``sampled`` with the state
+    # it reached.
+
+    def actuate(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The first half of :meth:`apply`: the drive (the torque applied is returned,
+        the torque on the joints is in :attr:`joint_torque`)."""
+        return self._actuate(tau)
+
+    def sampled(self, q: Sequence[float] | NDArray[np.float64], ee: ArrayLike) -> None:
+        """The second half of :meth:`apply`: the sensors at the end of the period, given
+        the true joint positions and end effector the engine reached."""
+        self._sample(q, ee)
+
+    @property
+    def joint_torque(self) -> NDArray[np.float64]:
+        """The torque on the joints the engine holds over the next period (N m)."""
+        return self._tau_joint
 
     def joint_limits(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """URDF position limits (rad), each length n (inf where the URDF has none)."""

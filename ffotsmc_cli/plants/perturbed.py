@@ -133,10 +133,22 @@ class PerturbedPlant(Plant):
 
     def apply(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
         applied = self.inner.apply(tau)
+        self._next_period()
+        return applied
+
+    def actuate(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
+        """:meth:`apply` in two halves around the engine's period, as the simulated
+        arms have it (``plants/arm_model.py``)."""
+        return self.inner.actuate(tau)
+
+    def sampled(self, q: NDArray[np.float64], ee: NDArray[np.float64]) -> None:
+        self.inner.sampled(q, ee)
+        self._next_period()
+
+    def _next_period(self) -> None:
         self._k += 1
         if self._torque is not None:
             self.inner.set_external_torque(self._torque.at(self._k))
-        return applied
 
     def close(self) -> None:
         self.inner.close()

@@ -1,0 +1,416 @@
+"""Many lock-step runs of one MuJoCo model at once, on ``mujoco.batch.Batch``.
+
+A study (a comparison's variants, a sweep's points, a tuning's trials) is many
+runs of the same arm that differ in the controller, its gains and orders, and
+the perturbation draw. Run one after the other, each pays MuJoCo's physics on
+one core; ``mujoco.batch.Batch`` steps the simulations of one model on a thread
+pool in C, bit-identical to a loop over one ``MjData`` per simulation at any
+thread count. This module runs N such runs in lock-step in one process:
+
+    sessions = [prepare(run) for run in runs]       # as `ffotsmc run` prepares each
+    batch = Batch(model, N, threads, persistent)    # each simulation on its own model
+    every tick k:
+        for each simulation still running:
+            the first half of its tick              # sensors, controller, check, drive
+        batch.step(running, substeps, mjSTAGE_VEL)  # the engines' period, all at once
+        for each simulation still running:
+            the second half                         # the state reached, into its sensors
+
+Exactly the numbers of a single run. Every simulation is a :class:`Session`
+made by ``run.setup.prepare`` (its plant, controller, reference, perturbation
+and log writer), and its ticks are the single run's (``run/lockstep.py``): the
+compiled tick ``_arm_tick`` where plant and controller declare compiled parts,
+else the generic loop's calls, with ``apply`` in its two halves
+(``SimulatedArm.actuate`` / ``sampled``, which ``apply`` itself is made of). Only
+the engine's period moves into the batch: the torque the drive wrote into the
+arm's ``qfrc_applied`` is copied into the simulation's state row, and the joint
+positions and end effector come back from the batch. The batch keeps one
+``MjData`` per simulation (``persistent=True``) and each period is
+``mj_step`` once per sub-step followed by the position and velocity stages of
+the new state: the single run's ``mj_step2``, (``mj_step1``, ``mj_step2``) per
+further sub-step, ``mj_step1``, in the same order on the same numbers. Each
+simulation runs on its own arm's compiled model (``Batch.set_models``), so
+whatever the config changes in the model (payload, link-mass scale, friction,
+rotor inertia) is that simulation's own, and its state starts as the arm's reset
+left it (``mj_getState``). ``tests/test_batch.py`` checks every logged signal
+and the tables against single runs, to the bit, for several controllers, a
+perturbation, batch sizes 1 and 3 and 1 and 2 threads.
+
+Each simulation ends on its own, with the status and reason of a single run:
+``completed``; ``diverged`` (the tick check: not finite, ``[limits]``); ``crashed``
+(an exception in its tick, or MuJoCo raising in its step; the others go on);
+``interrupted`` (SIGINT or SIGTERM ends all of them, each log closed). Every log
+is closed with its end, as a single run's is.
+
+What batches (:func:`batch_refusal`): a MuJoCo plant on the lock-step clock,
+with no live view. Runs whose models differ in layout or sub-steps (the URDF,
+the joints, ``plant.substeps``) go in separate batches, one after the other.
+Wall-clock plants and the other engines keep the per-run path.
+
+The per-simulation work (controller, check, log) runs in this process's thread,
+one simulation after the other; only the physics is parallel. The numbers are
+in ``benchmarks/bench_batch.py``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import ffotsmc_cli.config as C
+from ffotsmc_cli.analysis.mae import mae_deg_mm, peak_deg_mm
+from ffotsmc_cli.control.base import plain
+from ffotsmc_cli.linalg import matvec
+from ffotsmc_cli.run.lockstep import CheckState, _arm_tick, _why_diverged, compiled_tick_parts
+from ffotsmc_cli.run.safety import run_limits
+from ffotsmc_cli.run.setup import RunResult, Session, StopFlag, prepare
+
+#: The ``plant.type`` whose runs batch.
+BATCH_PLANT = "mujoco"
+
+
+@dataclass(frozen=True)
+class BatchRun:
+    """One simulation of a batch: what ``run.run_experiment`` is given for a single run."""
+
+    exp: C.Experiment
+    config_text: str
+    variant: str | None = None
+    log_path: str | Path | None = None
+    config_label: str = ""
+    overwrite: bool = False
+
+
+def batch_refusal(exp: C.Experiment, view: Any = None) -> str | None:
+    """Why runs of ``exp`` cannot go in a batch (one line), or None when they can."""
+    if exp.plant.type != BATCH_PLANT:
+        return f'plant.type {exp.plant.type!r}: only plant.type = "{BATCH_PLANT}" runs in a batch'
+    if view is not None:
+        return "a live view watches one run at a time"
+    return None
+
+
+def default_threads(nsim: int) -> int:
+    """The batch's threads: one per CPU this process may use, at most one per simulation."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = os.cpu_count() or 1
+    return max(1, min(nsim, cpus))
+
+
+def _arm_of(plant: Any) -> Any:
+    """The MuJoCo arm inside a plant (a perturbed one wraps it)."""
+    from ffotsmc_cli.plants.mujoco import MuJoCoArm
+
+    arm = getattr(plant, "inner", plant) if not isinstance(plant, MuJoCoArm) else plant
+    if not isinstance(arm, MuJoCoArm):
+        raise C.ConfigError(f"plant: {type(plant).__name__} is not a MuJoCo arm; it cannot run in a batch")
+    return arm
+
+
+def _layout(arm: Any) -> tuple[Any, ...]:
+    """What simulations of one batch share: the model's layout and the period's sub-steps."""
+    m = arm.model
+    return (arm.urdf, tuple(arm.joint_names), m.nq, m.nv, m.nbody, arm.substeps, arm.integrator)
+
+
+# --- one simulation of the batch ----------------------------------------------------------
+
+
+class _Sim:
+    """One run of the batch: its session and the single run's tick, split at the engine.
+
+    :meth:`before` is the tick up to the drive (the torque the engine holds is then
+    in the arm's ``joint_torque``); :meth:`after` takes the state the engine reached.
+    ``status`` is None while it runs."""
+
+    def __init__(self, session: Session) -> None:
+        self.session = session
+        plant = session.plant
+        self.arm = _arm_of(plant)
+        self.n = n = plant.n_joints
+        planned = session.planned
+        self.errors = np.zeros((planned, n))
+        self.ee_err = np.zeros((planned, 3)) if session.ref_ee is not None else None
+        self.limits = run_limits(session.exp, plant)
+        self.status: str | None = None
+        self.reason = ""
+        self.done = 0
+        self.wall_s = 0.0
+        self.error: BaseException | None = None
+        arm = self.arm
+        self._ee_body, self._off, self._has_offset = arm._ee, arm._off, arm._has_offset
+        self._ee_buf = np.empty(3)
+        self.compiled = compiled_tick_parts(session)
+        if self.compiled is not None:
+            self._init_compiled()
+        else:
+            self._init_generic()
+
+    # The engine's side of the period.
+
+    def bind(self, i: int, qpos: np.ndarray, xpos: np.ndarray, xmat: np.ndarray) -> None:
+        """This simulation's rows (``i``) of the batch's live arrays."""
+        self._q = qpos[i, : self.n]
+        self._xpos = xpos[i, self._ee_body]
+        self._xrot = xmat[i, self._ee_body].reshape(3, 3)
+
+    def reached(self) -> tuple[np.ndarray, np.ndarray]:
+        """The true joint positions and end effector of the state the batch reached: what
+        ``MuJoCoArm._advance`` returns (the same offset arithmetic, ``_true_ee``)."""
+        if self._has_offset:
+            matvec(self._xrot, self._off, self._ee_buf)  # fixed order, not BLAS (ffotsmc_cli/linalg.py)
+            self._ee_buf += self._xpos
+            return self._q, self._ee_buf
+        return self._q, self._xpos
+
+    # The compiled tick (run/lockstep.py, _compiled_ticks).
+
+    def _init_compiled(self) -> None:
+        s = self.session
+        arm, ctrl = self.compiled
+        bounds, errors, ee_ref, ee_errors = self.limits.check_args(self.errors, s.ref_ee, self.ee_err)
+        self._check = plain(CheckState(bounds, errors, ee_errors))
+        self._ee_ref = ee_ref
+        self._ctrl = plain(ctrl)
+        names = s.writer.joint_signals
+        self._e_row, self._tau_row = names.index("e"), names.index("tau")
+        self._sensors, self._drive = plain(arm.sensors), plain(arm.drive)
+        self._ref3 = s.ref3
+        self._tick_q, self._tick_ee = np.zeros(self.n), np.zeros(3)  # not read at k = 0
+        self.before = self._before_compiled
+        self.after = self._after_compiled
+
+    def _before_compiled(self, k: int) -> None:
+        s, h, perf = self.session, self.session.h, time.perf_counter
+        sig = s.row_signals
+        c0 = perf()
+        bad = _arm_tick(
+            k, self._tick_q, self._tick_ee, self._sensors, self._check, self._drive, self._ref3,
+            self._ee_ref, sig, self._e_row, self._tau_row, s.row_ee, s.row_ee_d, self._ctrl,
+        )  # fmt: skip
+        compute = perf() - c0
+        s.writer.write_row(k, k * h, s.row, h, compute, 0.0, False)
+        if s.after_tick is not None:
+            s.after_tick(k, sig[0], s.bound.diag, sig[self._tau_row], s.row_ee, h, compute, 0.0)
+        if bad:
+            self.status = "diverged"
+            self.reason = _why_diverged(bad, k, h, self.limits, sig[0], sig[self._e_row])
+
+    def _after_compiled(self, k: int) -> None:
+        self._tick_q, self._tick_ee = self.reached()
+        self.done = k + 1
+
+    # The generic loop (run/lockstep.py, _generic_ticks), apply in its two halves.
+
+    def _init_generic(self) -> None:
+        s = self.session
+        self._check_fn = self.limits.tick_check(self.errors, s.ref_ee, self.ee_err)
+        self.before = self._before_generic
+        self.after = self._after_generic
+
+    def _before_generic(self, k: int) -> None:
+        s, plant, perf = self.session, self.session.plant, time.perf_counter
+        x, xdot = plant.measure()
+        s.row_x[:] = x
+        s.row_xdot[:] = xdot
+        x, xdot = s.row_x, s.row_xdot
+        c0 = perf()
+        d = s.controller.step(x, xdot, s.ref_x[k], s.ref_v[k], s.ref_a[k])
+        self._compute = perf() - c0
+        ee = None
+        if s.ref_ee is not None:
+            s.row_ee[:] = plant.end_effector()
+            ee = s.row_ee
+        self._d, self._ee = d, ee
+        bad = self._check_fn(k, x, xdot, d.tau, d.e, ee)
+        if bad:
+            s.log(k, x, xdot, d, d.tau, ee, s.h, self._compute)
+            self.status, self.reason = "diverged", _why_diverged(bad, k, s.h, self.limits, x, d.e)
+            return
+        try:
+            self._tau = plant.actuate(d.tau)
+        except BaseException:
+            s.log(k, x, xdot, d, d.tau, ee, s.h, self._compute)  # as commanded: the plant failed on it
+            raise
+
+    def _after_generic(self, k: int) -> None:
+        s, d = self.session, self._d
+        q, ee = self.reached()
+        s.plant.sampled(q, ee)
+        s.controller.applied(self._tau)
+        s.log(k, s.row_x, s.row_xdot, d, self._tau, self._ee, s.h, self._compute)
+        self.done = k + 1
+
+    # The end (run/lockstep.py, run_lockstep).
+
+    def finish(self) -> RunResult:
+        """Close the log with the simulation's end and report it as a single run does."""
+        s, plant, done = self.session, self.session.plant, self.done
+        status, reason = self.status or "completed", self.reason
+        ee_err = self.ee_err
+        mae = mae_deg_mm(
+            self.errors[:done],
+            list(plant.revolute),
+            list(plant.joint_names),
+            None if ee_err is None else ee_err[:done],
+        )
+        try:
+            s.finish(status, reason, extra={"mae": mae, "wall_s": f"{self.wall_s:.6f}", "batch": "true"})
+        finally:
+            plant.close()
+        peak = peak_deg_mm(self.errors[:done], list(plant.revolute), None if ee_err is None else ee_err[:done])
+        return s.result(status, reason, done, self.wall_s, mae, peak=peak)
+
+
+# --- the batch ------------------------------------------------------------------------------
+
+
+def run_batch(
+    runs: Sequence[BatchRun], *, threads: int | None = None, stop: StopFlag | None = None
+) -> list[RunResult | BaseException]:
+    """Run ``runs`` as batches (module docstring); one result per run, in order: its
+    :class:`RunResult`, or the exception that kept it from starting (a ConfigError, a
+    log file that exists) or ended it (status "crashed"; the log says so too).
+
+    ``threads``: the batch's threads (default :func:`default_threads`). ``stop``: an
+    active :class:`StopFlag` to honour (a new one is entered otherwise)."""
+    out: list[RunResult | BaseException | None] = [None] * len(runs)
+    sims: list[tuple[int, _Sim]] = []
+    try:
+        for i, r in enumerate(runs):
+            refusal = batch_refusal(r.exp)
+            if refusal is not None:
+                out[i] = C.ConfigError(refusal)
+                continue
+            try:
+                session = prepare(
+                    r.exp,
+                    r.config_text,
+                    r.variant,
+                    log_path=r.log_path,
+                    config_label=r.config_label,
+                    overwrite=r.overwrite,
+                )
+            except Exception as exc:  # noqa: BLE001 - this run's failure; the others run
+                out[i] = exc
+                continue
+            try:
+                sims.append((i, _Sim(session)))
+            except BaseException as exc:
+                session.finish("crashed", f"setup: {type(exc).__name__}: {exc}")
+                session.plant.close()
+                if not isinstance(exc, Exception):
+                    raise
+                out[i] = exc
+        groups: dict[tuple[Any, ...], list[tuple[int, _Sim]]] = {}
+        for i, sim in sims:
+            groups.setdefault(_layout(sim.arm), []).append((i, sim))
+        flag = stop if stop is not None else StopFlag()
+        with flag if stop is None else contextlib.nullcontext(), np.errstate(over="ignore", invalid="ignore"):
+            for group in groups.values():
+                _run_group([sim for _, sim in group], threads, flag)
+    finally:
+        # Every session is closed with how it ended, whatever ended this call.
+        for i, sim in sims:
+            if out[i] is None:
+                if sim.status is None and sim.error is None:
+                    sim.status = "interrupted"
+                    sim.reason = sim.reason or f"KeyboardInterrupt after {sim.done} samples"
+                try:
+                    out[i] = sim.finish() if sim.error is None else _crashed(sim)
+                except Exception as exc:  # noqa: BLE001 - its log could not be closed
+                    out[i] = exc
+    return out  # type: ignore[return-value]
+
+
+def _crashed(sim: _Sim) -> BaseException:
+    """A simulation that raised: its log closed as "crashed", the exception returned."""
+    exc = sim.error
+    assert exc is not None
+    sim.status = "crashed"
+    sim.reason = f"{type(exc).__name__}: {exc} after {sim.done} samples"
+    sim.finish()
+    return exc
+
+
+def _run_group(sims: list[_Sim], threads: int | None, stop: StopFlag) -> None:
+    """One ``Batch`` for simulations of one layout, stepped until each has ended."""
+    import mujoco
+    from mujoco.batch import Batch, SimulationError
+
+    nsim = len(sims)
+    arms = [s.arm for s in sims]
+    batch = Batch(arms[0].model, nsim, threads or default_threads(nsim), persistent=True)
+    batch.set_models([a.model for a in arms])
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    state = batch.state
+    for i, a in enumerate(arms):  # each simulation starts as its arm's reset left it
+        mujoco.mj_getState(a.model, a.data, state[i], spec)
+    vel = mujoco.mjtStage.mjSTAGE_VEL
+    batch.forward(None, vel)  # the arm's reset ended with mj_step1: the same stages
+    qpos, qfrc = batch.bind("qpos"), batch.bind("qfrc_applied")
+    xpos, xmat = batch.bind("xpos"), batch.bind("xmat")
+    for i, s in enumerate(sims):
+        s.bind(i, qpos, xpos, xmat)
+    substeps = arms[0].substeps
+    planned = max(s.session.planned for s in sims)
+    running = list(range(nsim))
+    perf = time.perf_counter
+    wall0 = perf()
+    for k in range(planned):
+        if stop.requested:
+            for i in running:
+                sims[i].status, sims[i].reason = "interrupted", f"{stop.requested} after {k} samples"
+                sims[i].wall_s = perf() - wall0
+            return
+        stepping = []
+        for i in running:
+            s = sims[i]
+            if k >= s.session.planned:
+                s.status = "completed"
+            else:
+                try:
+                    s.before(k)
+                except KeyboardInterrupt:
+                    raise
+                except BaseException as exc:  # noqa: BLE001 - this simulation crashed; the others go on
+                    s.error = exc
+                if s.status is None and s.error is None:
+                    qfrc[i, : s.n] = s.arm.joint_torque
+                    stepping.append(i)
+                    continue
+            s.wall_s = perf() - wall0
+        if stepping:
+            ids = np.array(stepping, dtype=np.int32)
+            try:
+                batch.step(ids, substeps, vel)
+            except SimulationError as exc:
+                for i in exc.ids.tolist():
+                    sims[i].error = RuntimeError(f"MuJoCo: {batch.error(i)}")
+                    sims[i].wall_s = perf() - wall0
+            for i in stepping:
+                s = sims[i]
+                if s.error is not None:
+                    continue
+                try:
+                    s.after(k)
+                except KeyboardInterrupt:
+                    raise
+                except BaseException as exc:  # noqa: BLE001
+                    s.error = exc
+                    s.wall_s = perf() - wall0
+        running = [i for i in stepping if sims[i].error is None]
+        if not running:
+            return
+    for i in running:
+        sims[i].status = sims[i].status or "completed"
+        sims[i].wall_s = perf() - wall0

@@ -1,0 +1,93 @@
+"""Runs in a MuJoCo batch (``run/batch.py``) give exactly the numbers of single runs.
+
+Every simulation of a batch is compared with an ``ffotsmc run`` of the same
+point (``run_experiment``, the single run's path): every logged signal, the end
+effector and the MAE and peak tables equal to the bit (only ``compute_s``, a wall
+time, differs), its status and reason the same. The points differ in controller
+(SPO variants, PID, ADRC), in perturbation (noise, delay, external torque,
+payload and link mass: the generic tick and a model of its own), in torque limit
+(the clipped path), and one of them leaves its tracking bound early (it stops,
+the others go on); batches of 1 and of several simulations, on 1 and 2 threads.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from ffotsmc_cli.config import load_experiment
+from ffotsmc_cli.config.overrides import parse_overrides
+from ffotsmc_cli.logs import read_log
+from ffotsmc_cli.run import run_experiment
+from ffotsmc_cli.run.batch import BatchRun, run_batch
+
+CONFIG = ROOT / "configs" / "sim-iiwa-mujoco" / "assembly.toml"
+SHORT = ["run.duration_s=0.3"]
+PERTURBED = [
+    "perturbation.seed=7",
+    "perturbation.encoder_noise_rad=2e-5",
+    "perturbation.delay_samples=1",
+    'perturbation.external_torque={kind = "random", std = 0.5, bandwidth_hz = 20}',
+    "plant.payload_kg=1.5",
+    "plant.link_mass_scale=1.1",
+]
+#: (variant, overrides): the points of the batch.
+POINTS = [
+    ("FFOTSMCSPO", []),
+    ("PID", ["plant.actuator.torque_limit=[320, 33, 176, 176, 110, 40, 40]"]),
+    ("ADRC", PERTURBED),
+    ("TSMCSPO", ["perturbation.seed=8", "perturbation.encoder_noise_rad=1e-5", "plant.payload_kg=0.5"]),
+    ("SMCSPO", ["limits.tracking_error_max=1e-4"]),  # leaves its bound within a few ticks
+]
+
+
+def _point(variant: str, sets: list[str]) -> tuple:
+    exp, text = load_experiment(CONFIG, parse_overrides([*SHORT, *sets]))
+    return exp, text, variant
+
+
+def _same_run(single, single_log, batched, batched_log) -> None:
+    assert batched.status == single.status
+    assert batched.reason == single.reason
+    assert batched.samples == single.samples
+    assert batched.mae == single.mae
+    assert batched.peak == single.peak
+    a, b = read_log(single_log), read_log(batched_log)
+    assert set(a.data) == set(b.data)
+    for name in a.data:
+        if name != "compute_s":
+            np.testing.assert_array_equal(a.data[name], b.data[name], err_msg=name)
+    assert a.end["status"] == b.end["status"]
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_every_simulation_of_a_batch_is_the_single_run_to_the_bit(threads, tmp_path):
+    points = [_point(v, sets) for v, sets in POINTS]
+    singles = [
+        run_experiment(exp, text, variant=v, log_path=tmp_path / f"s{i}.mcap", progress=False)
+        for i, (exp, text, v) in enumerate(points)
+    ]
+    assert singles[-1].status == "diverged" and singles[0].status == "completed"
+    runs = [BatchRun(exp, text, v, tmp_path / f"b{i}.mcap") for i, (exp, text, v) in enumerate(points)]
+    batched = run_batch(runs, threads=threads)
+    for i, (s, b) in enumerate(zip(singles, batched, strict=True)):
+        assert not isinstance(b, BaseException), b
+        _same_run(s, tmp_path / f"s{i}.mcap", b, tmp_path / f"b{i}.mcap")
+
+
+def test_a_batch_of_one_is_the_single_run(tmp_path):
+    exp, text, v = _point("ADRC", PERTURBED)
+    single = run_experiment(exp, text, variant=v, log_path=tmp_path / "s.mcap", progress=False)
+    (batched,) = run_batch([BatchRun(exp, text, v, tmp_path / "b.mcap")], threads=1)
+    _same_run(single, tmp_path / "s.mcap", batched, tmp_path / "b.mcap")
+
+
+def test_a_run_that_cannot_start_is_its_own_failure(tmp_path):
+    """A log file that exists keeps one run from starting; the others run."""
+    exp, text, _ = _point("PID", [])
+    taken = tmp_path / "taken.mcap"
+    taken.write_bytes(b"")
+    out = run_batch([BatchRun(exp, text, "PID", taken), BatchRun(exp, text, "PID", tmp_path / "ok.mcap")])
+    assert isinstance(out[0], FileExistsError)
+    assert out[1].status == "completed"
