@@ -91,3 +91,24 @@ def test_a_run_that_cannot_start_is_its_own_failure(tmp_path):
     out = run_batch([BatchRun(exp, text, "PID", taken), BatchRun(exp, text, "PID", tmp_path / "ok.mcap")])
     assert isinstance(out[0], FileExistsError)
     assert out[1].status == "completed"
+
+
+def test_compare_of_a_mujoco_config_runs_one_batch_with_the_per_run_logs(tmp_path):
+    """``compare`` of a MuJoCo config runs its variants in one batch in this process;
+    each variant's log holds what the per-run path writes (the metadata too, but for
+    the time, process and machine of the run), and the results are the same."""
+    from ffotsmc_cli.run.compare import run_variants
+
+    exp, text, _ = _point("FFOTSMCSPO", [])
+    names = ["SMCSPO", "FFOTSMCSPO", "PID"]
+    per_run = run_variants(exp, text, names, log_dir=tmp_path / "a", jobs=1, progress=False, batch=False)
+    batched = run_variants(exp, text, names, log_dir=tmp_path / "b", progress=False)
+    assert [r.variant for r in batched.results] == names
+    timing = {"started_utc", "pid", "provenance"}
+    for a, b in zip(per_run.results, batched.results, strict=True):
+        _same_run(a, a.log_path, b, b.log_path)
+        la, lb = read_log(a.log_path), read_log(b.log_path)
+        assert lb.end["batch"].startswith("3 simulations on ") and "batch" not in la.end
+        assert {k: v for k, v in la.meta.items() if k not in timing} == {
+            k: v for k, v in lb.meta.items() if k not in timing
+        }

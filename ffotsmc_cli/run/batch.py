@@ -146,6 +146,8 @@ class _Sim:
         self.done = 0
         self.wall_s = 0.0
         self.error: BaseException | None = None
+        #: The batch it ran in, for the log's end record.
+        self.note = "not started"
         arm = self.arm
         self._ee_body, self._off, self._has_offset = arm._ee, arm._off, arm._has_offset
         self._ee_buf = np.empty(3)
@@ -264,7 +266,7 @@ class _Sim:
             None if ee_err is None else ee_err[:done],
         )
         try:
-            s.finish(status, reason, extra={"mae": mae, "wall_s": f"{self.wall_s:.6f}", "batch": "true"})
+            s.finish(status, reason, extra={"mae": mae, "wall_s": f"{self.wall_s:.6f}", "batch": self.note})
         finally:
             plant.close()
         peak = peak_deg_mm(self.errors[:done], list(plant.revolute), None if ee_err is None else ee_err[:done])
@@ -349,7 +351,10 @@ def _run_group(sims: list[_Sim], threads: int | None, stop: StopFlag) -> None:
 
     nsim = len(sims)
     arms = [s.arm for s in sims]
-    batch = Batch(arms[0].model, nsim, threads or default_threads(nsim), persistent=True)
+    threads = threads or default_threads(nsim)
+    for s in sims:
+        s.note = f"{nsim} simulations on {threads} threads (mujoco.batch)"
+    batch = Batch(arms[0].model, nsim, threads, persistent=True)
     batch.set_models([a.model for a in arms])
     spec = mujoco.mjtState.mjSTATE_INTEGRATION
     state = batch.state
@@ -414,3 +419,26 @@ def _run_group(sims: list[_Sim], threads: int | None, stop: StopFlag) -> None:
     for i in running:
         sims[i].status = sims[i].status or "completed"
         sims[i].wall_s = perf() - wall0
+
+
+def compare_in_batch(tasks: Sequence[tuple], *, threads: int | None = None) -> Any:
+    """A comparison's tasks ``(exp, config_text, variant, log_path, label, view)`` as one
+    batch (``run/compare.py``): its :class:`~ffotsmc_cli.run.compare.Comparison`, a run
+    that could not start or crashed being a "crashed" result, as a worker's is there."""
+    from ffotsmc_cli.run.compare import Comparison, _failed
+
+    runs = [BatchRun(exp, text, v, path, label) for exp, text, v, path, label, _ in tasks]
+    out = Comparison()
+    with StopFlag() as stop:
+        done = run_batch(runs, threads=threads, stop=stop)
+    for (exp, _, v, path, _, _), res in zip(tasks, done, strict=True):
+        if isinstance(res, BaseException):
+            res = _failed(exp, v, Path(path), "crashed", f"{type(res).__name__}: {res}")
+        out.results.append(res)
+    if stop.requested:
+        out.stopped_by = stop.requested
+    model = next((r for r in out.results if r.joint_names), None)
+    for r in out.results:
+        if model is not None and not r.joint_names:
+            r.joint_names, r.revolute, r.planned_samples = model.joint_names, model.revolute, model.planned_samples
+    return out

@@ -177,6 +177,7 @@ def run_variants(
     config_label: str = "",
     progress: bool | None = None,
     view: Any = None,
+    batch: bool = True,
 ) -> Comparison:
     """Run the same experiment once per variant (everything else identical).
 
@@ -184,11 +185,16 @@ def run_variants(
     processes (module docstring), one after the other for a wall-clock plant (one
     arm: never two runs on its bus at once) or with ``jobs = 1``. ``progress``:
     None = when stderr is a terminal. ``view``: a live view (``viewer.live.LiveViewSpec``),
-    one recording per run.
+    one recording per run. ``batch``: a MuJoCo config's runs go in one batch in this
+    process (``run/batch.py``; the same logs and numbers), the others as above.
     """
+    from ffotsmc_cli.run.batch import batch_refusal, compare_in_batch
+
     variants = list(dict.fromkeys(resolve(exp, v)[1] for v in variants))  # checked before forking
     folder = _claim_folder(Path(log_dir or exp.log.dir), f"{exp.name}-compare-{utc_stamp()}")
     tasks = [(exp, config_text, v, folder / f"{v}.mcap", config_label, view) for v in variants]
+    if batch and batch_refusal(exp, view) is None:
+        return compare_in_batch(tasks, threads=jobs)
     jobs = max(1, jobs or min(len(tasks), os.cpu_count() or 1))
     return run_tasks(tasks, jobs=jobs, progress=progress)
 
