@@ -112,3 +112,71 @@ def test_compare_of_a_mujoco_config_runs_one_batch_with_the_per_run_logs(tmp_pat
         assert {k: v for k, v in la.meta.items() if k not in timing} == {
             k: v for k, v in lb.meta.items() if k not in timing
         }
+
+
+def _mujoco_sweep(tmp_path, samples: int = 3) -> "object":
+    from ffotsmc_cli.sweep import load_sweep
+
+    p = tmp_path / "sw.toml"
+    p.write_text(
+        f"""
+[sweep]
+name = "mj"
+base = "{CONFIG.as_posix()}"
+variants = ["SMCSPO", "FFOTSMCSPO", "PID"]
+samples = {samples}
+seed = 11
+
+[set]
+"run.duration_s" = 0.2
+
+[[axis]]
+key = "plant.payload_kg"
+distribution = "uniform"
+low = 0.0
+high = 3.0
+
+[[axis]]
+key = "perturbation.encoder_noise_rad"
+distribution = "choice"
+values = [0.0, 1e-5]
+
+[[axis]]
+key = "plant.actuator.coulomb"
+op = "scale"
+distribution = "uniform"
+low = 0.5
+high = 1.5
+"""
+    )
+    return load_sweep(p)
+
+
+def _rows(path) -> list[dict]:
+    import sqlite3
+
+    volatile = {"wall_s", "log_path", "worker", "attempts", "finished_utc"}
+    db = sqlite3.connect(path)
+    cur = db.execute("SELECT * FROM runs ORDER BY point, variant")
+    names = [d[0] for d in cur.description]
+    out = [{k: v for k, v in zip(names, r, strict=True) if k not in volatile} for r in cur]
+    db.close()
+    return out
+
+
+def test_a_mujoco_sweep_in_batches_writes_the_rows_of_single_runs(tmp_path):
+    """The sweep's points in batches on the local pool (the automatic size: one batch per
+    worker; and ``--batch 4``, batches that cut across points) give the rows of the
+    per-run path to the bit; a resumed sweep runs only what has no row, in batches too."""
+    from ffotsmc_cli.sweep import run_sweep
+
+    sweep = _mujoco_sweep(tmp_path)
+    run_sweep(sweep, tmp_path / "single.sqlite", jobs=2, progress=False, batch=1)
+    run_sweep(sweep, tmp_path / "auto.sqlite", jobs=2, progress=False, keep_logs=tmp_path / "logs")
+    ends = [read_log(p).end["batch"] for p in sorted((tmp_path / "logs").glob("*.mcap"))]
+    assert len(ends) == 9 and all(e.startswith(("5 simulations on 1 ", "4 simulations on 1 ")) for e in ends)
+    run_sweep(sweep, tmp_path / "four.sqlite", jobs=1, progress=False, batch=4)
+    single = _rows(tmp_path / "single.sqlite")
+    assert len(single) == 9 and all(r["status"] == "completed" for r in single)
+    assert _rows(tmp_path / "auto.sqlite") == single
+    assert _rows(tmp_path / "four.sqlite") == single

@@ -60,6 +60,14 @@ def sweep_run(
     ),
     force: bool = typer.Option(False, "--force", help="Replace --out if it exists."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    batch: int | None = typer.Option(
+        None,
+        "--batch",
+        min=1,
+        metavar="INT",
+        help="MuJoCo base configs: runs per batch, one batch per worker (default: the runs shared "
+        "among the workers, at most 20 a batch; 1: one run at a time).",
+    ),
 ) -> None:
     """Run every point of a sweep for every variant; one row per run in --out."""
     from ffotsmc_cli.config import ConfigError
@@ -83,6 +91,7 @@ def sweep_run(
             resume=resume,
             force=force,
             progress=None if not quiet else False,
+            batch=batch,
         )
     except ConfigError as exc:
         raise fail(str(exc)) from None

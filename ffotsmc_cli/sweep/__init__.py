@@ -117,8 +117,10 @@ def run_sweep(
     resume: bool = False,
     force: bool = False,
     progress: bool | None = None,
+    batch: int | None = None,
 ) -> SweepOutcome:
-    """Run every (point, variant) of ``sweep`` not yet in ``out``; see the module docstrings."""
+    """Run every (point, variant) of ``sweep`` not yet in ``out``; see the module docstrings.
+    ``batch``: runs per batch on a MuJoCo base config (``sweep.runner.batch_units``)."""
     plant_type = check_sweep(sweep)  # every point validated before the first run
     if scheduler:
         probe_scheduler(scheduler)  # a scheduler that does not answer: nothing is started
@@ -183,9 +185,9 @@ def run_sweep(
     try:
         with StopFlag() as stop:
             if scheduler:
-                outcome.lost = run_dask(tasks, scheduler, on_row, stop)
+                outcome.lost = run_dask(tasks, scheduler, on_row, stop, batch)
             else:
-                run_local(tasks, max(1, jobs or os.cpu_count() or 1), on_row, stop)
+                run_local(tasks, max(1, jobs or os.cpu_count() or 1), on_row, stop, batch)
             outcome.stopped_by = stop.signum
     finally:
         bar.close()

@@ -86,13 +86,9 @@ def _run_task(task: Task) -> dict[str, Any]:
     tmp = None
     try:
         exp, text = load_experiment(task.base, task.overrides)
-        if task.log_dir is not None:
-            # sweep_name carries the sweep's own tag: only this sweep's (interrupted) log
-            # of this run can be replaced.
-            log_path = Path(task.log_dir) / f"{task.sweep_name}-p{task.point:05d}-{task.variant}.mcap"
-        else:
+        if task.log_dir is None:
             tmp = tempfile.mkdtemp(prefix="ffotsmc-sweep-")
-            log_path = Path(tmp) / "run.mcap"
+        log_path = _log_path(task, tmp or "")
         res = run_experiment(
             exp,
             text,
@@ -109,16 +105,115 @@ def _run_task(task: Task) -> dict[str, Any]:
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
-    return row | {
+    return row | _result_fields(res, log_path if task.log_dir is not None else None)
+
+
+def _log_path(task: Task, tmp: str) -> Path:
+    """Where a run's log goes: the kept logs' folder, or a temporary one."""
+    if task.log_dir is not None:
+        # sweep_name carries the sweep's own tag: only this sweep's (interrupted) log
+        # of this run can be replaced.
+        return Path(task.log_dir) / f"{task.sweep_name}-p{task.point:05d}-{task.variant}.mcap"
+    return Path(tmp) / f"p{task.point:05d}-{task.variant}.mcap"
+
+
+def _result_fields(res: Any, log_path: Path | None) -> dict[str, Any]:
+    return {
         "status": res.status,
         "reason": res.reason,
         "samples": res.samples,
         "planned": res.planned_samples,
         "wall_s": res.wall_s,
-        "log_path": str(log_path) if task.log_dir is not None else None,
+        "log_path": None if log_path is None else str(log_path),
         "mae": res.mae,
         "max_error": res.peak,
     }
+
+
+# --- batches: many runs of a MuJoCo base config in one mujoco.batch (run/batch.py) ----------
+
+#: The most runs a batch gets when ``--batch`` is not given (each holds its reference,
+#: its arm and its log writer in memory).
+AUTO_BATCH_MAX = 20
+
+
+@dataclass(frozen=True)
+class TaskBatch:
+    """Runs of a sweep that go in one batch (``run/batch.py``), on one worker."""
+
+    tasks: tuple[Task, ...]
+
+
+Unit = Task | TaskBatch
+
+
+def run_unit(unit: Unit) -> list[dict[str, Any]]:
+    """The rows of one unit of work: a run, or a batch of runs (never raises for bad runs)."""
+    if isinstance(unit, Task):
+        return [run_task(unit)]
+    try:
+        return _run_task_batch(unit)
+    except KeyboardInterrupt:
+        return [{"point": t.point, "variant": t.variant, "seed": t.seed, "status": "interrupted"} for t in unit.tasks]
+
+
+def _run_task_batch(unit: TaskBatch) -> list[dict[str, Any]]:
+    """Every run of ``unit`` as :func:`run_task` runs one, but in one batch on one thread:
+    the same rows (``run/batch.py`` gives every run the numbers of a single one)."""
+    from ffotsmc_cli.config import ConfigError, load_experiment
+    from ffotsmc_cli.run.batch import BatchRun, run_batch
+
+    worker = f"{socket.gethostname()}:{os.getpid()}"
+    rows: list[dict[str, Any]] = []
+    runs: list[tuple[int, BatchRun, Path | None]] = []
+    tmp = tempfile.mkdtemp(prefix="ffotsmc-sweep-")
+    try:
+        for t in unit.tasks:
+            rows.append({"point": t.point, "variant": t.variant, "seed": t.seed, "worker": worker})
+            try:
+                exp, text = load_experiment(t.base, t.overrides)
+            except ConfigError as exc:
+                rows[-1] |= {"status": "failed", "reason": f"config: {exc}"}
+                continue
+            path = _log_path(t, tmp)
+            label = f"sweep {t.sweep_name} point {t.point}"
+            run = BatchRun(exp, text, t.variant, path, label, overwrite=True)
+            runs.append((len(rows) - 1, run, path if t.log_dir is not None else None))
+        done = run_batch([r for _, r, _ in runs], threads=1)
+        for (i, _, kept), res in zip(runs, done, strict=True):
+            if isinstance(res, ConfigError):
+                rows[i] |= {"status": "failed", "reason": f"config: {res}"}
+            elif isinstance(res, BaseException):
+                rows[i] |= {"status": "crashed", "reason": f"{type(res).__name__}: {res}"}
+            else:
+                rows[i] |= _result_fields(res, kept)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return rows
+
+
+def batch_units(tasks: Sequence[Task], batch: int | None, workers: int) -> list[Unit]:
+    """``tasks`` as units of work: batches of ``batch`` runs where the base config's plant
+    batches (``run.batch.batch_refusal``), else single runs. ``batch`` None: the tasks
+    shared evenly among ``workers`` (one batch each), at most :data:`AUTO_BATCH_MAX` a
+    batch; 1: no batches (the per-run path)."""
+    from ffotsmc_cli.config import ConfigError, load_experiment
+    from ffotsmc_cli.run.batch import batch_refusal
+
+    if not tasks or batch == 1:
+        return list(tasks)
+    try:
+        exp, _ = load_experiment(tasks[0].base, tasks[0].overrides)
+    except ConfigError:
+        return list(tasks)  # each run reports it
+    if batch_refusal(exp) is not None:
+        return list(tasks)
+    size = batch or min(AUTO_BATCH_MAX, -(-len(tasks) // max(1, workers)))
+    return [TaskBatch(tuple(tasks[i : i + size])) for i in range(0, len(tasks), size)]
+
+
+def unit_tasks(unit: Unit) -> tuple[Task, ...]:
+    return (unit,) if isinstance(unit, Task) else unit.tasks
 
 
 def failed_row(task: Task, reason: str, attempts: int = 1) -> dict[str, Any]:
@@ -211,47 +306,51 @@ class LocalPool:
             )
         return self._pool
 
-    def run(self, tasks: Sequence[Task], on_row: OnRow, stop: StopFlag) -> None:
-        """Every task on the pool (module docstring); a broken pool is replaced."""
+    def run(self, tasks: Sequence[Task], on_row: OnRow, stop: StopFlag, batch: int | None = 1) -> None:
+        """Every task on the pool (module docstring); a broken pool is replaced. ``batch``:
+        runs per batch where the plant batches (:func:`batch_units`; 1: none)."""
         from concurrent.futures import FIRST_COMPLETED, wait
         from concurrent.futures.process import BrokenProcessPool
 
-        pending: deque[Task] = deque(tasks)
-        attempts: Counter[Task] = Counter()
+        pending: deque[Unit] = deque(batch_units(tasks, batch, self.workers))
+        attempts: Counter[Unit] = Counter()
         jobs = self.workers
 
-        def retry(t: Task, why: str) -> None:
-            attempts[t] += 1
-            if attempts[t] >= ATTEMPTS:
-                on_row(failed_row(t, f"{why} ({attempts[t]} attempts)", attempts[t]))
+        def retry(u: Unit, why: str) -> None:
+            attempts[u] += 1
+            if attempts[u] >= ATTEMPTS:
+                for t in unit_tasks(u):
+                    on_row(failed_row(t, f"{why} ({attempts[u]} attempts)", attempts[u]))
             else:
-                pending.appendleft(t)
+                pending.appendleft(u)
 
         while pending and not stop.requested:
             pool = self._get(tasks)
-            inflight: dict[Any, Task] = {}
+            inflight: dict[Any, Unit] = {}
             broken = False
             try:
                 while (pending or inflight) and not stop.requested and not broken:
                     while pending and len(inflight) < 2 * jobs:
-                        t = pending.popleft()
-                        inflight[pool.submit(run_task, t)] = t
+                        u = pending.popleft()
+                        inflight[pool.submit(run_unit, u)] = u
                     done, _ = wait(list(inflight), timeout=0.2, return_when=FIRST_COMPLETED)
                     for f in done:
-                        t = inflight.pop(f)
+                        u = inflight.pop(f)
                         try:
-                            row = f.result()
+                            rows = f.result()
                         except BrokenProcessPool:
                             broken = True
-                            retry(t, "worker process died")
+                            retry(u, "worker process died")
                         except Exception as exc:  # noqa: BLE001 - e.g. an unpicklable result
-                            on_row(failed_row(t, f"{type(exc).__name__}: {exc}"))
+                            for t in unit_tasks(u):
+                                on_row(failed_row(t, f"{type(exc).__name__}: {exc}"))
                         else:
-                            row["attempts"] = attempts[t] + 1
-                            on_row(row)
+                            for row in rows:
+                                row["attempts"] = attempts[u] + 1
+                                on_row(row)
                 if broken:
-                    for t in inflight.values():
-                        retry(t, "worker process died")
+                    for u in inflight.values():
+                        retry(u, "worker process died")
                     inflight.clear()
             finally:
                 if stop.requested:
@@ -260,18 +359,18 @@ class LocalPool:
                     self.close()
 
 
-def run_local(tasks: Sequence[Task], jobs: int, on_row: OnRow, stop: StopFlag) -> None:
+def run_local(tasks: Sequence[Task], jobs: int, on_row: OnRow, stop: StopFlag, batch: int | None = 1) -> None:
     """Every task on a pool of at most ``jobs`` forked workers, one per task at most
-    (module docstring)."""
+    (module docstring); ``batch``: see :meth:`LocalPool.run`."""
     with LocalPool(jobs, len(tasks)) as pool:
-        pool.run(tasks, on_row, stop)
+        pool.run(tasks, on_row, stop, batch)
 
 
 #: Seconds a stopped sweep waits for the runs in flight to end before killing their workers.
 STOP_GRACE_S = 10.0
 
 
-def _stop_runs(pool: Any, inflight: dict[Any, Task], on_row: OnRow) -> None:
+def _stop_runs(pool: Any, inflight: dict[Any, Unit], on_row: OnRow) -> None:
     """After a stop: cancel what has not started, ask the running runs to stop (again
     every half second: a worker between two runs ignores it), keep the rows of runs
     that finished anyway, and kill workers still busy after :data:`STOP_GRACE_S`."""
@@ -285,11 +384,12 @@ def _stop_runs(pool: Any, inflight: dict[Any, Task], on_row: OnRow) -> None:
         for f in done:
             running.remove(f)
             try:
-                row = f.result()
+                rows = f.result()
             except BaseException:  # noqa: BLE001, S112 - a worker stopped or dead on the signal
                 continue
-            if row.get("status") != "interrupted":
-                on_row(row)
+            for row in rows:
+                if row.get("status") != "interrupted":
+                    on_row(row)
     if running:
         for proc in list(getattr(pool, "_processes", {}).values()):
             with contextlib.suppress(ProcessLookupError, PermissionError):
@@ -363,10 +463,14 @@ def _quiet_distributed() -> Any:
             lg.setLevel(level)
 
 
-def run_dask(tasks: Sequence[Task], scheduler: str, on_row: OnRow, stop: StopFlag) -> str | None:
-    """Every task on the Dask cluster at ``scheduler`` (module docstring). Returns None,
-    or one line saying why the cluster was given up (scheduler lost, no worker left):
-    the runs it did not report are then not rows, so ``--resume`` runs them."""
+def run_dask(
+    tasks: Sequence[Task], scheduler: str, on_row: OnRow, stop: StopFlag, batch: int | None = 1
+) -> str | None:
+    """Every task on the Dask cluster at ``scheduler`` (module docstring), a batch of
+    runs per Dask task where the plant batches (``batch``, :func:`batch_units`; None:
+    :data:`AUTO_BATCH_MAX` a batch at most). Returns None, or one line saying why the
+    cluster was given up (scheduler lost, no worker left): the runs it did not report
+    are then not rows, so ``--resume`` runs them."""
     import uuid
 
     from distributed import Client
@@ -382,12 +486,13 @@ def run_dask(tasks: Sequence[Task], scheduler: str, on_row: OnRow, stop: StopFla
         tag = uuid.uuid4().hex[:8]
         lost: str | None = None
         try:
-            by_key: dict[str, Task] = {}
+            by_key: dict[str, Unit] = {}
             futures = []
-            for t in tasks:
-                key = f"ffotsmc-{t.sweep_name}-{tag}-{t.point}-{t.variant}"
-                by_key[key] = t
-                futures.append(client.submit(run_task, t, key=key, pure=False, retries=1))
+            for u in batch_units(tasks, batch, max(1, len(tasks) // AUTO_BATCH_MAX)):
+                t = unit_tasks(u)[0]
+                key = f"ffotsmc-{t.sweep_name}-{tag}-{t.point}-{t.variant}-{len(unit_tasks(u))}"
+                by_key[key] = u
+                futures.append(client.submit(run_unit, u, key=key, pure=False, retries=1))
             pending = set(futures)
             # Woken by each future's end (the callbacks run on the client's thread), or
             # every POLL_S to look at the stop flag and the cluster: a stop acts at once,
@@ -402,12 +507,14 @@ def run_dask(tasks: Sequence[Task], scheduler: str, on_row: OnRow, stop: StopFla
                 done = {f for f in pending if f.status != "pending"}
                 pending -= done
                 for f in done:
-                    t = by_key[f.key]
+                    u = by_key[f.key]
                     if f.status == "finished":
-                        on_row(f.result() | {"attempts": 1})
+                        for row in f.result():
+                            on_row(row | {"attempts": 1})
                     elif f.status == "error":
                         exc = f.exception()
-                        on_row(failed_row(t, f"{type(exc).__name__}: {exc}"))
+                        for t in unit_tasks(u):
+                            on_row(failed_row(t, f"{type(exc).__name__}: {exc}"))
                     else:  # cancelled or lost with the scheduler: not run, not a result
                         lost = lost or f"lost the Dask scheduler at {scheduler}"
                 lost = lost or watch.check(bool(done))
