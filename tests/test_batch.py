@@ -180,3 +180,24 @@ def test_a_mujoco_sweep_in_batches_writes_the_rows_of_single_runs(tmp_path):
     assert len(single) == 9 and all(r["status"] == "completed" for r in single)
     assert _rows(tmp_path / "auto.sqlite") == single
     assert _rows(tmp_path / "four.sqlite") == single
+
+
+def test_a_mujoco_tuning_runs_its_trials_in_a_batch_with_the_numbers_of_single_runs(tmp_path):
+    """``tune --batch 4``: four trials asked at once and run as one batch; each trial's
+    MAE table is that of a single run of its gains."""
+    from ffotsmc_cli.tune.objective import Objective
+    from ffotsmc_cli.tune.space import Param
+    from ffotsmc_cli.tune.study import TuneSpec, run_study
+
+    fixed = parse_overrides(["run.duration_s=0.2"])
+    spec = TuneSpec(
+        CONFIG, "FOSMCSPO", [Param("controller.k1", 2.0, 40.0, log=True)], fixed, Objective(), 4, 3,
+        "mj", f"sqlite:///{tmp_path / 'mj.db'}",
+    )  # fmt: skip
+    out = run_study(spec, batch=4)
+    trials = out.study.trials
+    assert len(trials) == 4 and all(t.value is not None for t in trials)
+    for t in trials:
+        exp, text = load_experiment(CONFIG, parse_overrides(["run.duration_s=0.2", *t.user_attrs["overrides"]]))
+        single = run_experiment(exp, text, variant="FOSMCSPO", log_path=tmp_path / f"t{t.number}.mcap", progress=False)
+        assert t.user_attrs["mae"] == single.mae

@@ -62,6 +62,14 @@ def tune(  # noqa: PLR0913 - one option per knob of a tuning
     fmt: str = typer.Option("table", "--format", help="Comparison tables: table | markdown | csv | json."),
     force: bool = typer.Option(False, "--force", help="Replace --out (and the plots) if they exist."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No line per trial."),
+    batch: int | None = typer.Option(
+        None,
+        "--batch",
+        min=1,
+        metavar="INT",
+        help="MuJoCo base configs: trials asked at once per worker, run as one batch "
+        "(default: one per worker, as without batches).",
+    ),
 ) -> None:
     """Tune a variant's gains with Optuna (TPE, seeded); write the best config, ready to run.
 
@@ -103,7 +111,7 @@ def tune(  # noqa: PLR0913 - one option per knob of a tuning
         results[v] = _tune_one(
             path, v, params[v], fixed, obj, trials, seed, storage,
             _study_name(study, v, len(names)), pruner, jobs, scheduler,
-            targets[v], plot if not many else None, force, quiet,
+            targets[v], plot if not many else None, force, quiet, batch,
         )  # fmt: skip
     if len(names) > 1 or variants is not None:
         _comparison(path, exp, fixed, names, results, targets, fmt, jobs)
@@ -175,7 +183,7 @@ def _plan(config, variant, variants, sets, space, objective, sweep, draws, robus
 
 def _tune_one(  # noqa: PLR0913
     path, variant, params, fixed, obj, trials, seed, storage, study_name, pruner, jobs, scheduler,
-    target, plot, force, quiet,
+    target, plot, force, quiet, batch=None,
 ):  # noqa: ANN001, ANN202  # fmt: skip
     from ffotsmc_cli.config import ConfigError
     from ffotsmc_cli.tune.output import best_config_text, best_trial, best_trials_table, counts, importances
@@ -197,7 +205,7 @@ def _tune_one(  # noqa: PLR0913
         typer.echo(f"  {variant} trial {t.number}: {value}{'  (' + why + ')' if why else ''}", err=True)
 
     try:
-        outcome = run_study(spec, jobs=jobs, scheduler=scheduler, on_trial=on_trial)
+        outcome = run_study(spec, jobs=jobs, scheduler=scheduler, on_trial=on_trial, batch=batch)
     except ConfigError as exc:
         raise fail(str(exc)) from None
     st = outcome.study

@@ -46,7 +46,7 @@ from typing import Any
 from ffotsmc_cli.config.overrides import Override
 from ffotsmc_cli.config.types import ConfigError
 from ffotsmc_cli.run.setup import StopFlag
-from ffotsmc_cli.sweep.runner import LocalPool, Task, run_dask, run_task
+from ffotsmc_cli.sweep.runner import LocalPool, Task, batch_units, run_dask, run_unit
 from ffotsmc_cli.tune.objective import Objective, rows_score
 from ffotsmc_cli.tune.space import Param
 
@@ -256,19 +256,21 @@ class _Heartbeat:
 
 
 def _execute(
-    tasks: Sequence[Task], pool: LocalPool | None, scheduler: str | None, stop: StopFlag
+    tasks: Sequence[Task], pool: LocalPool | None, scheduler: str | None, stop: StopFlag, batch: int = 1
 ) -> tuple[list[dict[str, Any]], str | None]:
-    """The rows of ``tasks``, and why a Dask cluster was given up (None if it was not)."""
+    """The rows of ``tasks``, and why a Dask cluster was given up (None if it was not).
+    On a MuJoCo base config the tasks go in batches (``sweep.runner.batch_units``): one
+    per local worker, or ``batch`` a Dask task; in this process, all in one."""
     rows: list[dict[str, Any]] = []
     if scheduler:
-        return rows, run_dask(tasks, scheduler, rows.append, stop)
+        return rows, run_dask(tasks, scheduler, rows.append, stop, batch)
     elif pool is None or len(tasks) == 1:
-        for t in tasks:  # in this process: no fork per trial
-            rows.append(run_task(t))
+        for u in batch_units(tasks, None, 1):  # in this process: no fork per trial
+            rows.extend(run_unit(u))
             if rows[-1]["status"] == "interrupted" or stop.requested:
                 break
     else:
-        pool.run(tasks, rows.append, stop)
+        pool.run(tasks, rows.append, stop, None)
     return rows, None
 
 
@@ -294,9 +296,14 @@ def run_study(
     jobs: int | None = 1,
     scheduler: str | None = None,
     on_trial: OnTrial | None = None,
+    batch: int | None = None,
 ) -> TuneOutcome:
     """Run trials until ``spec.trials`` have an outcome (module docstring). ``jobs``:
-    trials at once (on Dask, by default, one per worker thread of the cluster)."""
+    trials at once (on Dask, by default, one per worker thread of the cluster).
+    ``batch``: on a MuJoCo base config, trials asked at once per worker, run as one
+    batch (``run/batch.py``); None or 1: one per worker, so the sampler sees the trials
+    in the order it does without batches (more at once change what it has seen when it
+    asks)."""
     study = open_study(spec)
     if scheduler and jobs is None:
         jobs = _cluster_threads(scheduler)
@@ -311,9 +318,10 @@ def run_study(
         # One pool for the whole study (its workers forked once), as large as a batch can be.
         local = LocalPool(jobs, spec.trials) if jobs > 1 and not scheduler else None
         with StopFlag() as stop, _Heartbeat(study._storage) as beat, local or contextlib.nullcontext():  # noqa: SLF001
-            tuner = _Tuner(spec, study, jobs, scheduler, stop, beat, outcome, on_trial, local)
+            per = max(1, batch or 1)
+            tuner = _Tuner(spec, study, jobs, scheduler, stop, beat, outcome, on_trial, local, per)
             while counted(study) < spec.trials and not stop.requested and outcome.lost is None:
-                tuner.run_batch(min(tuner.jobs, spec.trials - counted(study)))
+                tuner.run_batch(min(tuner.jobs * per, spec.trials - counted(study)))
             outcome.stopped_by = stop.signum
     finally:
         outcome.wall_s = time.monotonic() - started
@@ -333,6 +341,8 @@ class _Tuner:
     outcome: TuneOutcome
     on_trial: OnTrial | None
     pool: LocalPool | None = None
+    #: Trials per worker in a round, run as one batch where the plant batches.
+    per_worker: int = 1
 
     def run_batch(self, n: int) -> None:
         from optuna.trial import TrialState
@@ -356,7 +366,7 @@ class _Tuner:
         for d in range(last + 1):
             # Task.point carries the trial number, so each row finds its trial.
             todo = [dataclasses.replace(tasks[num][d], point=num) for num in live]
-            done, lost = _execute(todo, self.pool, self.scheduler, self.stop)
+            done, lost = _execute(todo, self.pool, self.scheduler, self.stop, self.per_worker)
             got = {r["point"]: r for r in done}
             if lost is not None:
                 self.outcome.lost = lost
