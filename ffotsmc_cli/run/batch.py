@@ -42,6 +42,11 @@ Each simulation ends on its own, with the status and reason of a single run:
 ``interrupted`` (SIGINT or SIGTERM ends all of them, each log closed). Every log
 is closed with its end, as a single run's is.
 
+A study's run needs its tables, not its ticks: ``BatchRun.log_ticks = False``
+(a sweep or tuning without ``--keep-logs``) skips the per-tick records, and the log
+holds the run's metadata and end only. The tables come from the tick check's
+errors, as a single run's do, so they are the same.
+
 What batches (:func:`batch_refusal`): a MuJoCo plant on the lock-step clock,
 with no live view. Runs whose models differ in layout or sub-steps (the URDF,
 the joints, ``plant.substeps``) go in separate batches, one after the other.
@@ -86,6 +91,9 @@ class BatchRun:
     log_path: str | Path | None = None
     config_label: str = ""
     overwrite: bool = False
+    #: Write every tick to the log (False: the log holds the run's metadata and its end
+    #: only; the tables come from the tick check, not the log, so they are the same).
+    log_ticks: bool = True
 
 
 def batch_refusal(exp: C.Experiment, view: Any = None) -> str | None:
@@ -132,8 +140,9 @@ class _Sim:
     in the arm's ``joint_torque``); :meth:`after` takes the state the engine reached.
     ``status`` is None while it runs."""
 
-    def __init__(self, session: Session) -> None:
+    def __init__(self, session: Session, log_ticks: bool = True) -> None:
         self.session = session
+        self.log_ticks = log_ticks
         plant = session.plant
         self.arm = _arm_of(plant)
         self.n = n = plant.n_joints
@@ -200,9 +209,10 @@ class _Sim:
             self._ee_ref, sig, self._e_row, self._tau_row, s.row_ee, s.row_ee_d, self._ctrl,
         )  # fmt: skip
         compute = perf() - c0
-        s.writer.write_row(k, k * h, s.row, h, compute, 0.0, False)
-        if s.after_tick is not None:
-            s.after_tick(k, sig[0], s.bound.diag, sig[self._tau_row], s.row_ee, h, compute, 0.0)
+        if self.log_ticks:
+            s.writer.write_row(k, k * h, s.row, h, compute, 0.0, False)
+            if s.after_tick is not None:
+                s.after_tick(k, sig[0], s.bound.diag, sig[self._tau_row], s.row_ee, h, compute, 0.0)
         if bad:
             self.status = "diverged"
             self.reason = _why_diverged(bad, k, h, self.limits, sig[0], sig[self._e_row])
@@ -235,21 +245,25 @@ class _Sim:
         self._d, self._ee = d, ee
         bad = self._check_fn(k, x, xdot, d.tau, d.e, ee)
         if bad:
-            s.log(k, x, xdot, d, d.tau, ee, s.h, self._compute)
+            self._log(k, x, xdot, d, d.tau, ee)
             self.status, self.reason = "diverged", _why_diverged(bad, k, s.h, self.limits, x, d.e)
             return
         try:
             self._tau = plant.actuate(d.tau)
         except BaseException:
-            s.log(k, x, xdot, d, d.tau, ee, s.h, self._compute)  # as commanded: the plant failed on it
+            self._log(k, x, xdot, d, d.tau, ee)  # as commanded: the plant failed on it
             raise
+
+    def _log(self, k: int, x: Any, xdot: Any, d: Any, tau: Any, ee: Any) -> None:
+        if self.log_ticks:
+            self.session.log(k, x, xdot, d, tau, ee, self.session.h, self._compute)
 
     def _after_generic(self, k: int) -> None:
         s, d = self.session, self._d
         q, ee = self.reached()
         s.plant.sampled(q, ee)
         s.controller.applied(self._tau)
-        s.log(k, s.row_x, s.row_xdot, d, self._tau, self._ee, s.h, self._compute)
+        self._log(k, s.row_x, s.row_xdot, d, self._tau, self._ee)
         self.done = k + 1
 
     # The end (run/lockstep.py, run_lockstep).
@@ -306,7 +320,7 @@ def run_batch(
                 out[i] = exc
                 continue
             try:
-                sims.append((i, _Sim(session)))
+                sims.append((i, _Sim(session, r.log_ticks)))
             except BaseException as exc:
                 session.finish("crashed", f"setup: {type(exc).__name__}: {exc}")
                 session.plant.close()

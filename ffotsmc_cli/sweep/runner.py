@@ -177,7 +177,9 @@ def _run_task_batch(unit: TaskBatch) -> list[dict[str, Any]]:
                 continue
             path = _log_path(t, tmp)
             label = f"sweep {t.sweep_name} point {t.point}"
-            run = BatchRun(exp, text, t.variant, path, label, overwrite=True)
+            # A row needs no ticks in the log (its tables come from the run's tick check):
+            # only kept logs get them.
+            run = BatchRun(exp, text, t.variant, path, label, overwrite=True, log_ticks=t.log_dir is not None)
             runs.append((len(rows) - 1, run, path if t.log_dir is not None else None))
         done = run_batch([r for _, r, _ in runs], threads=1)
         for (i, _, kept), res in zip(runs, done, strict=True):
