@@ -39,6 +39,15 @@ POINTS = [
     ("ADRC", PERTURBED),
     ("TSMCSPO", ["perturbation.seed=8", "perturbation.encoder_noise_rad=1e-5", "plant.payload_kg=0.5"]),
     ("SMCSPO", ["limits.tracking_error_max=1e-4"]),  # leaves its bound within a few ticks
+    (
+        "FOTSMCSPO",
+        [
+            "perturbation.seed=9",
+            "perturbation.encoder_noise_rad=1e-5",
+            "perturbation.velocity_noise_rad_s=1e-3",
+            'perturbation.external_torque={kind = "random", std = 0.5, bandwidth_hz = 20}',
+        ],
+    ),
 ]
 
 
@@ -68,7 +77,7 @@ def test_every_simulation_of_a_batch_is_the_single_run_to_the_bit(threads, tmp_p
         run_experiment(exp, text, variant=v, log_path=tmp_path / f"s{i}.mcap", progress=False)
         for i, (exp, text, v) in enumerate(points)
     ]
-    assert singles[-1].status == "diverged" and singles[0].status == "completed"
+    assert singles[4].status == "diverged" and singles[0].status == "completed"
     runs = [BatchRun(exp, text, v, tmp_path / f"b{i}.mcap") for i, (exp, text, v) in enumerate(points)]
     batched = run_batch(runs, threads=threads)
     for i, (s, b) in enumerate(zip(singles, batched, strict=True)):
@@ -201,3 +210,18 @@ def test_a_mujoco_tuning_runs_its_trials_in_a_batch_with_the_numbers_of_single_r
         exp, text = load_experiment(CONFIG, parse_overrides(["run.duration_s=0.2", *t.user_attrs["overrides"]]))
         single = run_experiment(exp, text, variant="FOSMCSPO", log_path=tmp_path / f"t{t.number}.mcap", progress=False)
         assert t.user_attrs["mae"] == single.mae
+
+
+def test_a_perturbation_without_extra_delay_runs_the_compiled_tick(tmp_path):
+    """Noise and external torque are drawn up front and run in the compiled tick (the
+    bit-identity test above covers its numbers); extra delay runs the generic one."""
+    from ffotsmc_cli.run.batch import _Sim
+    from ffotsmc_cli.run.setup import prepare
+
+    for i, (sets, compiled) in enumerate(((POINTS[5][1], True), (PERTURBED, False), ([], True))):
+        exp, text, v = _point("PID", sets)
+        sim = _Sim(prepare(exp, text, v, log_path=tmp_path / f"{i}.mcap"))
+        assert (sim.compiled is not None) is compiled
+        assert (sim._pert is not None) is (compiled and bool(sets))
+        sim.session.finish("interrupted", "test")
+        sim.session.plant.close()

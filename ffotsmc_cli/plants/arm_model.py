@@ -477,7 +477,11 @@ class SimulatedArm(Plant):
         :meth:`measure` or what they call must change this too, or return None."""
         if self._ext is not None:
             return None
-        sensors = SensorState(
+        return CompiledArm(self.sensor_state(), DriveState(self._hi, self._tau_joint), self._advance)
+
+    def sensor_state(self) -> SensorState:
+        """The sensors as kernel state (:func:`sense`), views of the arm's own buffers."""
+        return SensorState(
             self._pos,
             self._Q,
             self._V,
@@ -489,7 +493,6 @@ class SimulatedArm(Plant):
             self.delay_samples,
             self._ee_delay,
         )
-        return CompiledArm(sensors, DriveState(self._hi, self._tau_joint), self._advance)
 
     @abc.abstractmethod
     def _advance(self, tau_joint: NDArray[np.float64]) -> tuple[Any, Any]:

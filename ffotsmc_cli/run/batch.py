@@ -65,16 +65,18 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 import ffotsmc_cli.config as C
 from ffotsmc_cli.analysis.mae import mae_deg_mm, peak_deg_mm
-from ffotsmc_cli.control.base import plain
+from ffotsmc_cli.control.base import controller_applied, controller_step, plain
+from ffotsmc_cli.jit import kernel, warm_up_with
 from ffotsmc_cli.linalg import matvec
+from ffotsmc_cli.plants.arm_model import DriveState, SensorState, drive_clip, sense
 from ffotsmc_cli.run.lockstep import CheckState, _arm_tick, _why_diverged, compiled_tick_parts
-from ffotsmc_cli.run.safety import run_limits
+from ffotsmc_cli.run.safety import check_tick, run_limits
 from ffotsmc_cli.run.setup import RunResult, Session, StopFlag, prepare
 
 #: The ``plant.type`` whose runs batch.
@@ -130,6 +132,148 @@ def _layout(arm: Any) -> tuple[Any, ...]:
     return (arm.urdf, tuple(arm.joint_names), m.nq, m.nv, m.nbody, arm.substeps, arm.integrator)
 
 
+# --- the compiled tick of a perturbed arm ------------------------------------------------
+
+
+class PerturbationState(NamedTuple):
+    """A ``[perturbation]`` without extra delay, for :func:`_perturbed_arm_tick`: the noise
+    draws of every tick (planned, 2, n: position, velocity) and their standard
+    deviations, whether there is noise; the external torque of every period (planned, n)
+    and whether there is one; where the drive's own torque goes when there is."""
+
+    noise: np.ndarray
+    pos_std: np.ndarray
+    vel_std: np.ndarray
+    noisy: bool
+    ext: np.ndarray
+    has_ext: bool
+    applied: np.ndarray
+
+
+@kernel
+def _perturbed_arm_tick(
+    k: int,
+    q: np.ndarray,
+    ee_true: np.ndarray,
+    sensors: Any,
+    check: Any,
+    drive: Any,
+    pert: Any,
+    ref3: np.ndarray,
+    ref_ee: np.ndarray,
+    sig: np.ndarray,
+    e_row: int,
+    tau_row: int,
+    row_ee: np.ndarray,
+    row_ee_d: np.ndarray,
+    ctrl: Any,
+) -> int:
+    """``run/lockstep.py``'s ``_arm_tick`` seen through ``plants/perturbed.py``: the same
+    steps in the order the generic loop runs them on a ``PerturbedPlant`` (no extra
+    delay): the sensors, then white noise on the reading (``x += z * std``, the draws
+    of tick k), the controller, the check, the drive, and with an external torque the
+    joint torque = the drive's + tau_ext(k), the controller told of the drive's torque
+    (which the log records). Returns what ``_arm_tick`` returns."""
+    sensors, check = SensorState(*sensors), CheckState(*check)
+    drive, pert = DriveState(*drive), PerturbationState(*pert)
+    x, xdot = sig[0], sig[1]
+    n = x.shape[0]
+    sense(k, q, ee_true, sensors, x, xdot, row_ee)
+    if pert.noisy:
+        z = pert.noise[k]
+        for j in range(n):
+            x[j] = x[j] + z[0, j] * pert.pos_std[j]
+        for j in range(n):
+            xdot[j] = xdot[j] + z[1, j] * pert.vel_std[j]
+    ref = ref3[k]
+    for i in range(3):
+        for j in range(n):
+            sig[2 + i, j] = ref[i, j]
+        row_ee_d[i] = ref_ee[k, i]
+    controller_step(x, xdot, ref[0], ref[1], ref[2], ctrl)
+    tau = sig[tau_row]
+    bad = check_tick(k, x, xdot, tau, sig[e_row], check.bounds, check.errors, row_ee, ref_ee, check.ee_errors)
+    if bad:
+        return bad
+    tau_joint = drive.tau_joint
+    if pert.has_ext:
+        a = pert.applied
+        drive_clip(tau, drive.limit, a)
+        controller_applied(a, tau, ctrl)
+        for j in range(n):
+            tau[j] = a[j]
+            tau_joint[j] = a[j] + pert.ext[k, j]
+    elif drive_clip(tau, drive.limit, tau_joint):
+        controller_applied(tau_joint, tau, ctrl)
+        for j in range(n):
+            tau[j] = tau_joint[j]
+    return 0
+
+
+def perturbation_state(plant: Any, planned: int) -> PerturbationState | None:
+    """The compiled form of a ``PerturbedPlant``'s perturbation for ``planned`` ticks, or
+    None where there is none or it has extra delay (that runs the generic tick). Every
+    random number is drawn here, from the plant's own generators in the order its
+    ``measure`` and ``apply`` draw them, so the run sees the same values."""
+    from ffotsmc_cli.plants.perturbed import PerturbedPlant
+
+    if not isinstance(plant, PerturbedPlant) or plant.cfg.delay_samples:
+        return None
+    n = plant.n_joints
+    noisy = bool(plant._noisy)
+    noise = np.zeros((0, 2, n))
+    if noisy:
+        noise = np.empty((planned, 2, n))
+        rng = plant._rng
+        for k in range(planned):  # measure(): the position's draws, then the velocity's
+            noise[k, 0] = rng.standard_normal(n)
+            noise[k, 1] = rng.standard_normal(n)
+    torque = plant._torque
+    ext = np.zeros((0, n))
+    if torque is not None:
+        ext = np.empty((planned, n))
+        ext[0] = plant.inner._ext  # connect() set tau_ext(0); apply() sets the next one
+        for k in range(1, planned):
+            ext[k] = torque.at(k)
+    return PerturbationState(
+        noise, plant._pos_std, plant._vel_std, noisy, ext, torque is not None, np.zeros(n)
+    )
+
+
+@warm_up_with
+def _warm_up() -> None:
+    from ffotsmc_cli.control.adrc import ADRCController
+    from ffotsmc_cli.control.controller import VARIANTS, Gains, SlidingModeController
+    from ffotsmc_cli.control.pid import PIDController
+
+    one, z3 = np.ones(1), np.zeros(3)
+    pos, ring, ering = np.zeros(2, dtype=np.int64), np.zeros((2, 1)), np.zeros((2, 3))
+    sensors = SensorState(pos, ring, ring.copy(), ering, one, one, 1.0, True, np.zeros(1, dtype=np.int64), 0)
+    check = CheckState(np.ones((3, 1)), np.zeros((1, 1)), np.zeros((1, 3)))
+    pert = PerturbationState(np.zeros((1, 2, 1)), one, one, True, np.zeros((1, 1)), True, one.copy())
+    for ctrl in (
+        SlidingModeController(VARIANTS["FFOTSMCSPO"], Gains(one, one, one, one, one, one, one), 0.002),
+        PIDController(one, one, one, one, one, one, 0.002),
+        ADRCController(one, one, one, one, 0.002),
+    ):
+        sig = np.zeros((5 + len(ctrl.signals), 1))
+        ctrl.bind_output(sig[5:])
+        names = tuple(ctrl.signals)
+        _perturbed_arm_tick(
+            0, one, z3, plain(sensors), plain(check), plain(DriveState(one, one.copy())), plain(pert),
+            np.zeros((1, 3, 1)), np.zeros((1, 3)), sig, 5 + names.index("e"), 5 + names.index("tau"),
+            z3.copy(), z3.copy(), plain(ctrl.compiled_part()),
+        )  # fmt: skip
+
+
+class SimpleArm(NamedTuple):
+    """The sensors and drive of an arm for the compiled tick (``CompiledArm`` without
+    the engine's step, which is the batch's)."""
+
+    sensors: SensorState
+    drive: DriveState
+
+
 # --- one simulation of the batch ----------------------------------------------------------
 
 
@@ -160,11 +304,28 @@ class _Sim:
         arm = self.arm
         self._ee_body, self._off, self._has_offset = arm._ee, arm._off, arm._has_offset
         self._ee_buf = np.empty(3)
+        self._pert = None
         self.compiled = compiled_tick_parts(session)
+        if self.compiled is None:
+            self.compiled = self._perturbed_parts()
         if self.compiled is not None:
             self._init_compiled()
         else:
             self._init_generic()
+
+    def _perturbed_parts(self) -> tuple[Any, Any] | None:
+        """The compiled parts of a perturbed arm (:func:`_perturbed_arm_tick`), or None."""
+        s = self.session
+        ctrl = s.bound
+        if ctrl is None or s.row_ee is None:
+            return None
+        state = ctrl.compiled_part()
+        pert = perturbation_state(s.plant, s.planned) if state is not None else None
+        if pert is None:
+            return None
+        self._pert = plain(pert)
+        arm = self.arm
+        return (SimpleArm(arm.sensor_state(), DriveState(arm._hi, arm.joint_torque)), state)
 
     # The engine's side of the period.
 
@@ -204,10 +365,16 @@ class _Sim:
         s, h, perf = self.session, self.session.h, time.perf_counter
         sig = s.row_signals
         c0 = perf()
-        bad = _arm_tick(
-            k, self._tick_q, self._tick_ee, self._sensors, self._check, self._drive, self._ref3,
-            self._ee_ref, sig, self._e_row, self._tau_row, s.row_ee, s.row_ee_d, self._ctrl,
-        )  # fmt: skip
+        if self._pert is None:
+            bad = _arm_tick(
+                k, self._tick_q, self._tick_ee, self._sensors, self._check, self._drive, self._ref3,
+                self._ee_ref, sig, self._e_row, self._tau_row, s.row_ee, s.row_ee_d, self._ctrl,
+            )  # fmt: skip
+        else:
+            bad = _perturbed_arm_tick(
+                k, self._tick_q, self._tick_ee, self._sensors, self._check, self._drive, self._pert,
+                self._ref3, self._ee_ref, sig, self._e_row, self._tau_row, s.row_ee, s.row_ee_d, self._ctrl,
+            )  # fmt: skip
         compute = perf() - c0
         if self.log_ticks:
             s.writer.write_row(k, k * h, s.row, h, compute, 0.0, False)

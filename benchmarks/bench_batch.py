@@ -1,0 +1,215 @@
+"""Benchmark: batched MuJoCo runs (run/batch.py) against the engine's limit and the per-run path.
+
+    python benchmarks/bench_batch.py [--draws 4] [--threads 1,2] [--duration 37.5] [--no-cli]
+
+The task is configs/sim-iiwa-mujoco/assembly.toml (the 37.5 s assembly task, two
+physics sub-steps per 2 ms tick), the study the five variants times K Monte-Carlo
+draws (payload, encoder noise, friction, as configs/sweeps/sim-iiwa-montecarlo.toml
+draws them), N = 5 K runs. Each row is one way of running those N simulations;
+aggregate real-time factor = N x duration / wall, and microseconds per
+simulation-tick = wall / (N x ticks):
+
+* bare ``Batch``: the same model, N simulations, two sub-steps per tick, with a
+  trivial compiled PD law over (N, 7) writing ``qfrc_applied`` between steps: the
+  engine's limit for this loop (no sensors, controller, check or log);
+* ``run_batch``: the N runs in one batch in this process (the rows' path of a
+  sweep without kept logs: no per-tick records), loop wall as the runs report it,
+  and start to end (set-up of the N sessions included);
+* ``sweep``: ``run_sweep`` of the same points on the local pool with 2 workers,
+  in batches (one per worker) and per run (``--batch 1``), start to end.
+
+Then, unless ``--no-cli``, ``ffotsmc compare --variants all`` of the config against
+one ``ffotsmc run`` of it, each a new process, start to exit, logs written.
+Prints a markdown table. Not a test: numbers depend on the machine and its load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+from ffotsmc_cli.config import load_experiment  # noqa: E402
+from ffotsmc_cli.config.overrides import parse_overrides  # noqa: E402
+from ffotsmc_cli.jit import kernel  # noqa: E402
+
+CONFIG = ROOT / "configs" / "sim-iiwa-mujoco" / "assembly.toml"
+VARIANTS = ["SMCSPO", "TSMCSPO", "FOSMCSPO", "FOTSMCSPO", "FFOTSMCSPO"]
+
+
+def sweep_file(tmp: Path, draws: int, duration: float) -> Path:
+    p = tmp / "mc.toml"
+    p.write_text(
+        f"""
+[sweep]
+name = "bench-batch"
+base = "{CONFIG.as_posix()}"
+variants = "all"
+samples = {draws}
+seed = 2026
+
+[set]
+"run.duration_s" = {duration}
+
+[[axis]]
+key = "plant.payload_kg"
+distribution = "uniform"
+low = 0.0
+high = 3.0
+
+[[axis]]
+key = "perturbation.encoder_noise_rad"
+distribution = "uniform"
+low = 0.0
+high = 2e-5
+
+[[axis]]
+key = "plant.actuator.viscous"
+op = "scale"
+distribution = "uniform"
+low = 0.5
+high = 1.5
+
+[[axis]]
+key = "plant.actuator.coulomb"
+op = "scale"
+distribution = "uniform"
+low = 0.5
+high = 1.5
+"""
+    )
+    return p
+
+
+@kernel
+def _pd(qpos: np.ndarray, qvel: np.ndarray, target: np.ndarray, kp: np.ndarray, kd: np.ndarray,
+        out: np.ndarray) -> None:
+    """tau = kp (q_d - q) - kd qd per simulation and joint: the trivial law of the bare loop."""
+    for i in range(out.shape[0]):
+        for j in range(out.shape[1]):
+            out[i, j] = kp[j] * (target[j] - qpos[i, j]) - kd[j] * qvel[i, j]
+
+
+def bare_batch(nsim: int, threads: int, ticks: int) -> float:
+    """Wall time of ``ticks`` ticks of N simulations under the PD law (s)."""
+    import mujoco
+    from mujoco.batch import Batch
+
+    from ffotsmc_cli.plants.base import make_plant
+
+    exp, _ = load_experiment(CONFIG)
+    arm = make_plant(exp.plant, exp.run.sample_time_s)
+    n = arm.n_joints
+    b = Batch(arm.model, nsim, threads, persistent=True)
+    for i in range(nsim):
+        mujoco.mj_getState(arm.model, arm.data, b.state[i], mujoco.mjtState.mjSTATE_INTEGRATION)
+    vel = mujoco.mjtStage.mjSTAGE_VEL
+    b.forward(None, vel)
+    qpos, qvel, qfrc = b.bind("qpos"), b.bind("qvel"), b.bind("qfrc_applied")
+    b.bind("xpos")  # the end effector, as the runs read it
+    target = arm.true_state()[0].copy()
+    kp, kd = np.full(n, 400.0), np.full(n, 40.0)
+    tau = np.zeros((nsim, n))
+    _pd(qpos[:, :n], qvel[:, :n], target, kp, kd, tau)  # compiled before the clock starts
+    substeps = arm.substeps
+    t0 = time.perf_counter()
+    for _ in range(ticks):
+        _pd(qpos[:, :n], qvel[:, :n], target, kp, kd, tau)
+        qfrc[:, :n] = tau
+        b.step(None, substeps, vel)
+    return time.perf_counter() - t0
+
+
+def study_batch(spec: Path, threads: int) -> tuple[float, float, int]:
+    """The sweep's N runs in one batch here: (loop wall, start-to-end wall, N)."""
+    from ffotsmc_cli.run.batch import BatchRun, run_batch
+    from ffotsmc_cli.sweep import load_sweep
+
+    sweep = load_sweep(spec)
+    t0 = time.perf_counter()
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for p in sweep.points():
+            exp, text = load_experiment(sweep.base, p.overrides)
+            for v in sweep.variants:
+                runs.append(BatchRun(exp, text, v, Path(tmp) / f"{p.index}-{v}.mcap", log_ticks=False))
+        out = run_batch(runs, threads=threads)
+    total = time.perf_counter() - t0
+    bad = [r for r in out if isinstance(r, BaseException) or r.status != "completed"]
+    if bad:
+        raise SystemExit(f"bench: a run did not complete: {bad[0]}")
+    return max(r.wall_s for r in out), total, len(out)
+
+
+def study_sweep(spec: Path, tmp: Path, batch: int | None, jobs: int) -> tuple[float, int]:
+    from ffotsmc_cli.sweep import load_sweep, run_sweep
+
+    out = tmp / f"sweep-{batch}-{jobs}.sqlite"
+    t0 = time.perf_counter()
+    o = run_sweep(load_sweep(spec), out, jobs=jobs, progress=False, batch=batch, force=True)
+    return time.perf_counter() - t0, o.ran
+
+
+def cli_wall(args: list[str], cwd: Path) -> float:
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "ffotsmc_cli.cli", *args], cwd=cwd, check=True, capture_output=True)
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--draws", type=int, default=4, help="Monte-Carlo draws K (N = 5 K runs)")
+    ap.add_argument("--threads", default="1,2", help="the batches' threads, a comma list")
+    ap.add_argument("--duration", type=float, default=37.5, help="seconds of each run (37.5: the task)")
+    ap.add_argument("--no-cli", action="store_true", help="skip the compare / run processes")
+    a = ap.parse_args()
+    exp, _ = load_experiment(CONFIG, parse_overrides([f"run.duration_s={a.duration}"]))
+    h = exp.run.sample_time_s
+    ticks = round(a.duration / h)
+    nsim = 5 * a.draws
+    rows: list[tuple[str, float, int]] = []  # (what, wall s, simulations)
+    with tempfile.TemporaryDirectory() as t:
+        tmp = Path(t)
+        spec = sweep_file(tmp, a.draws, a.duration)
+        from ffotsmc_cli.run.setup import warm_up_for
+
+        warm_up_for(exp)
+        for th in (int(x) for x in a.threads.split(",")):
+            rows.append((f"bare `Batch` + compiled PD, {th} thread(s)", bare_batch(nsim, th, ticks), nsim))
+            loop, total, n = study_batch(spec, th)
+            rows.append((f"`run_batch`, {th} thread(s): the loop", loop, n))
+            rows.append((f"`run_batch`, {th} thread(s): set-up included", total, n))
+        wall, n = study_sweep(spec, tmp, None, 2)
+        rows.append(("`sweep`, local pool, 2 workers, batches (default)", wall, n))
+        wall, n = study_sweep(spec, tmp, 1, 2)
+        rows.append(("`sweep`, local pool, 2 workers, `--batch 1` (per run)", wall, n))
+        cli_rows = []
+        if not a.no_cli:
+            logs = tmp / "logs"
+            run = cli_wall(["run", str(CONFIG), "-q", "--log", str(tmp / "run.mcap")], ROOT)
+            cmp = cli_wall(["compare", str(CONFIG), "--variants", "all", "-q", "--log-dir", str(logs)], ROOT)
+            cli_rows = [("`ffotsmc run` (1 run)", run), ("`ffotsmc compare --variants all` (5 runs)", cmp)]
+    print(f"N = {nsim} simulations of {a.duration:g} s ({ticks} ticks), CPUs: {os.cpu_count()}\n")
+    print("| what | wall s | us per simulation-tick | aggregate real-time factor |")
+    print("|---|---|---|---|")
+    for what, wall, n in rows:
+        print(f"| {what} | {wall:.2f} | {wall / (n * ticks) * 1e6:.1f} | {n * a.duration / wall:.0f}x |")
+    if cli_rows:
+        print("\n| process, start to exit | wall s |")
+        print("|---|---|")
+        for what, wall in cli_rows:
+            print(f"| {what} | {wall:.2f} |")
+        print(f"\ncompare / run: {cli_rows[1][1] / cli_rows[0][1]:.2f}x")
+
+
+if __name__ == "__main__":
+    main()
