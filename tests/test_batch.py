@@ -225,3 +225,33 @@ def test_a_perturbation_without_extra_delay_runs_the_compiled_tick(tmp_path):
         assert (sim._pert is not None) is (compiled and bool(sets))
         sim.session.finish("interrupted", "test")
         sim.session.plant.close()
+
+
+def test_no_batch_outlives_its_runs(tmp_path):
+    """The batch (and its thread pool) is freed when run_batch returns, not left to the
+    garbage collector: collected in a forked child (a sweep's pool worker), where the
+    pool's threads do not exist, it would hang that child. No object the collector
+    tracks holds an array of the batch's memory afterwards."""
+    import gc
+
+    from mujoco import _batch
+
+    def of_batch(a: object) -> bool:
+        while a is not None:
+            if isinstance(a, _batch.Batch):
+                return True
+            a = getattr(a, "base", None) if isinstance(a, np.ndarray) else None
+        return False
+
+    exp, text, _ = _point("PID", ["run.duration_s=0.02"])
+    gc.collect()
+    gc.disable()
+    try:
+        run_batch([BatchRun(exp, text, "PID", tmp_path / f"{i}.mcap") for i in range(2)], threads=2)
+        held = [
+            o for o in gc.get_objects()
+            if isinstance(o, dict) and any(isinstance(v, np.ndarray) and of_batch(v) for v in o.values())
+        ]  # fmt: skip
+    finally:
+        gc.enable()
+    assert held == []

@@ -19,8 +19,8 @@ thread count. This module runs N such runs in lock-step in one process:
 Exactly the numbers of a single run. Every simulation is a :class:`Session`
 made by ``run.setup.prepare`` (its plant, controller, reference, perturbation
 and log writer), and its ticks are the single run's (``run/lockstep.py``): the
-compiled tick ``_arm_tick`` where plant and controller declare compiled parts,
-else the generic loop's calls, with ``apply`` in its two halves
+compiled tick ``_arm_tick`` where plant and controller declare compiled parts
+(and its perturbed form, below), else the generic loop's calls, with ``apply`` in its two halves
 (``SimulatedArm.actuate`` / ``sampled``, which ``apply`` itself is made of). Only
 the engine's period moves into the batch: the torque the drive wrote into the
 arm's ``qfrc_applied`` is copied into the simulation's state row, and the joint
@@ -35,6 +35,12 @@ rotor inertia) is that simulation's own, and its state starts as the arm's reset
 left it (``mj_getState``). ``tests/test_batch.py`` checks every logged signal
 and the tables against single runs, to the bit, for several controllers, a
 perturbation, batch sizes 1 and 3 and 1 and 2 threads.
+
+A perturbed arm (``plants/perturbed.py``) without extra delay runs compiled too
+(:func:`_perturbed_arm_tick`): its noise draws and external torque are drawn at
+set-up from the plant's own generators in the order its ``measure`` and
+``apply`` would draw them, and the tick adds them where the wrapper does. Extra
+measurement delay keeps the generic tick.
 
 Each simulation ends on its own, with the status and reason of a single run:
 ``completed``; ``diverged`` (the tick check: not finite, ``[limits]``); ``crashed``
@@ -335,6 +341,14 @@ class _Sim:
         self._xpos = xpos[i, self._ee_body]
         self._xrot = xmat[i, self._ee_body].reshape(3, 3)
 
+    def unbind(self) -> None:
+        """Let go of the batch's arrays, so that the batch is freed when its run ends
+        (a batch's thread pool left to the garbage collector would be freed in a forked
+        child, where its threads do not exist, and hang it)."""
+        self._q = self._xpos = self._xrot = None  # type: ignore[assignment]
+        if self.compiled is not None:
+            self._tick_q, self._tick_ee = np.array(self._tick_q), np.array(self._tick_ee)
+
     def reached(self) -> tuple[np.ndarray, np.ndarray]:
         """The true joint positions and end effector of the state the batch reached: what
         ``MuJoCoArm._advance`` returns (the same offset arithmetic, ``_true_ee``)."""
@@ -528,7 +542,7 @@ def _crashed(sim: _Sim) -> BaseException:
 def _run_group(sims: list[_Sim], threads: int | None, stop: StopFlag) -> None:
     """One ``Batch`` for simulations of one layout, stepped until each has ended."""
     import mujoco
-    from mujoco.batch import Batch, SimulationError
+    from mujoco.batch import Batch
 
     nsim = len(sims)
     arms = [s.arm for s in sims]
@@ -541,13 +555,27 @@ def _run_group(sims: list[_Sim], threads: int | None, stop: StopFlag) -> None:
     state = batch.state
     for i, a in enumerate(arms):  # each simulation starts as its arm's reset left it
         mujoco.mj_getState(a.model, a.data, state[i], spec)
-    vel = mujoco.mjtStage.mjSTAGE_VEL
-    batch.forward(None, vel)  # the arm's reset ended with mj_step1: the same stages
+    del state
+    batch.forward(None, mujoco.mjtStage.mjSTAGE_VEL)  # the arm's reset ended with mj_step1
     qpos, qfrc = batch.bind("qpos"), batch.bind("qfrc_applied")
     xpos, xmat = batch.bind("xpos"), batch.bind("xmat")
     for i, s in enumerate(sims):
         s.bind(i, qpos, xpos, xmat)
-    substeps = arms[0].substeps
+    try:
+        _step_group(sims, batch, qfrc, arms[0].substeps, stop)
+    finally:
+        for s in sims:
+            s.unbind()
+        del qpos, qfrc, xpos, xmat, batch
+
+
+def _step_group(sims: list[_Sim], batch: Any, qfrc: np.ndarray, substeps: int, stop: StopFlag) -> None:
+    """Tick after tick until every simulation of the batch has ended (module docstring)."""
+    import mujoco
+    from mujoco.batch import SimulationError
+
+    vel = mujoco.mjtStage.mjSTAGE_VEL  # the period ends with mj_step1's stages
+    nsim = len(sims)
     planned = max(s.session.planned for s in sims)
     running = list(range(nsim))
     perf = time.perf_counter
