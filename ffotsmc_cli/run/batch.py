@@ -66,7 +66,6 @@ in ``benchmarks/bench_batch.py``.
 from __future__ import annotations
 
 import contextlib
-import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -114,12 +113,10 @@ def batch_refusal(exp: C.Experiment, view: Any = None) -> str | None:
 
 
 def default_threads(nsim: int) -> int:
-    """The batch's threads: one per CPU this process may use, at most one per simulation."""
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        cpus = os.cpu_count() or 1
-    return max(1, min(nsim, cpus))
+    """The batch's threads when none are asked for: one. On a 2-core machine shared with
+    other work, a second thread made every step slower at 5, 20 and 40 simulations
+    (``benchmarks/bench_batch.py`` measures both); on an idle machine ask for more."""
+    return 1
 
 
 def _arm_of(plant: Any) -> Any:
@@ -604,7 +601,8 @@ def _step_group(sims: list[_Sim], batch: Any, qfrc: np.ndarray, substeps: int, s
                     continue
             s.wall_s = perf() - wall0
         if stepping:
-            ids = np.array(stepping, dtype=np.int32)
+            # None while every simulation runs: the ids' validation costs more than a step.
+            ids = None if len(stepping) == nsim else np.array(stepping, dtype=np.int32)
             try:
                 batch.step(ids, substeps, vel)
             except SimulationError as exc:

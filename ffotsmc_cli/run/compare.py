@@ -186,7 +186,8 @@ def run_variants(
     arm: never two runs on its bus at once) or with ``jobs = 1``. ``progress``:
     None = when stderr is a terminal. ``view``: a live view (``viewer.live.LiveViewSpec``),
     one recording per run. ``batch``: a MuJoCo config's runs go in one batch in this
-    process (``run/batch.py``; the same logs and numbers), the others as above.
+    process (``run/batch.py``; the same logs and numbers; ``jobs``: its threads), the
+    others as above.
     """
     from ffotsmc_cli.run.batch import batch_refusal, compare_in_batch
 
