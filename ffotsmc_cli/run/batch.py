@@ -627,25 +627,3 @@ def _step_group(sims: list[_Sim], batch: Any, qfrc: np.ndarray, substeps: int, s
         sims[i].status = sims[i].status or "completed"
         sims[i].wall_s = perf() - wall0
 
-
-def compare_in_batch(tasks: Sequence[tuple], *, threads: int | None = None) -> Any:
-    """A comparison's tasks ``(exp, config_text, variant, log_path, label, view)`` as one
-    batch (``run/compare.py``): its :class:`~ffotsmc_cli.run.compare.Comparison`, a run
-    that could not start or crashed being a "crashed" result, as a worker's is there."""
-    from ffotsmc_cli.run.compare import Comparison, _failed
-
-    runs = [BatchRun(exp, text, v, path, label) for exp, text, v, path, label, _ in tasks]
-    out = Comparison()
-    with StopFlag() as stop:
-        done = run_batch(runs, threads=threads, stop=stop)
-    for (exp, _, v, path, _, _), res in zip(tasks, done, strict=True):
-        if isinstance(res, BaseException):
-            res = _failed(exp, v, Path(path), "crashed", f"{type(res).__name__}: {res}")
-        out.results.append(res)
-    if stop.requested:
-        out.stopped_by = stop.requested
-    model = next((r for r in out.results if r.joint_names), None)
-    for r in out.results:
-        if model is not None and not r.joint_names:
-            r.joint_names, r.revolute, r.planned_samples = model.joint_names, model.revolute, model.planned_samples
-    return out

@@ -189,15 +189,36 @@ def run_variants(
     process (``run/batch.py``; the same logs and numbers; ``jobs``: its threads), the
     others as above.
     """
-    from ffotsmc_cli.run.batch import batch_refusal, compare_in_batch
+    from ffotsmc_cli.run.batch import batch_refusal
 
     variants = list(dict.fromkeys(resolve(exp, v)[1] for v in variants))  # checked before forking
     folder = _claim_folder(Path(log_dir or exp.log.dir), f"{exp.name}-compare-{utc_stamp()}")
     tasks = [(exp, config_text, v, folder / f"{v}.mcap", config_label, view) for v in variants]
     if batch and batch_refusal(exp, view) is None:
-        return compare_in_batch(tasks, threads=jobs)
+        return _in_batch(tasks, jobs)
     jobs = max(1, jobs or min(len(tasks), os.cpu_count() or 1))
     return run_tasks(tasks, jobs=jobs, progress=progress)
+
+
+def _in_batch(tasks: list[tuple], threads: int | None) -> Comparison:
+    """The tasks as one batch in this process (``run/batch.py``), ``threads`` its threads;
+    a run that could not start or crashed is a "crashed" result, as a worker's is."""
+    from ffotsmc_cli.run.batch import BatchRun, run_batch
+
+    out = Comparison()
+    with StopFlag() as stop:
+        done = run_batch([BatchRun(*t[:5]) for t in tasks], threads=threads, stop=stop)
+    for (exp, _, v, path, _, _), res in zip(tasks, done, strict=True):
+        if isinstance(res, BaseException):
+            res = _failed(exp, v, path, "crashed", f"{type(res).__name__}: {res}")
+        out.results.append(res)
+    out.stopped_by = stop.requested
+    model = next((r for r in out.results if r.joint_names), None)  # as _parallel does
+    for r in out.results:
+        if model is not None and not r.joint_names:
+            r.joint_names, r.revolute = model.joint_names, model.revolute
+            r.planned_samples = model.planned_samples
+    return out
 
 
 def _claim_folder(parent: Path, name: str) -> Path:
