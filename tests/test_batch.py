@@ -222,7 +222,8 @@ def test_a_perturbation_without_extra_delay_runs_the_compiled_tick(tmp_path):
         exp, text, v = _point("PID", sets)
         sim = _Sim(prepare(exp, text, v, log_path=tmp_path / f"{i}.mcap"))
         assert (sim.compiled is not None) is compiled
-        assert (sim._pert is not None) is (compiled and bool(sets))
+        if compiled:  # noisy or with an external torque, where the config perturbs
+            assert bool(sim._pert[3] or sim._pert[5]) is bool(sets)
         sim.session.finish("interrupted", "test")
         sim.session.plant.close()
 

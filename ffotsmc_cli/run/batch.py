@@ -58,9 +58,12 @@ with no live view. Runs whose models differ in layout or sub-steps (the URDF,
 the joints, ``plant.substeps``) go in separate batches, one after the other.
 Wall-clock plants and the other engines keep the per-run path.
 
-The per-simulation work (controller, check, log) runs in this process's thread,
-one simulation after the other; only the physics is parallel. The numbers are
-in ``benchmarks/bench_batch.py``.
+The simulations that tick compiled do so in one kernel call per tick and
+controller type (:func:`_ticks`, over a numba typed List of their states), which
+also reads the batch's state and writes its torques; the per-tick records of
+those that log, and the generic ticks, are Python calls per simulation. All of it
+runs in this process's thread; only the physics runs on the batch's threads. The
+numbers are in ``benchmarks/bench_batch.py``.
 """
 
 from __future__ import annotations
@@ -80,7 +83,7 @@ from ffotsmc_cli.control.base import controller_applied, controller_step, plain
 from ffotsmc_cli.jit import kernel, warm_up_with
 from ffotsmc_cli.linalg import matvec
 from ffotsmc_cli.plants.arm_model import DriveState, SensorState, drive_clip, sense
-from ffotsmc_cli.run.lockstep import CheckState, _arm_tick, _why_diverged, compiled_tick_parts
+from ffotsmc_cli.run.lockstep import CheckState, _why_diverged, compiled_tick_parts
 from ffotsmc_cli.run.safety import check_tick, run_limits
 from ffotsmc_cli.run.setup import RunResult, Session, StopFlag, prepare
 
@@ -213,6 +216,52 @@ def _perturbed_arm_tick(
     return 0
 
 
+@kernel
+def _ticks(
+    k: int,
+    items: Any,
+    active: np.ndarray,
+    bad: np.ndarray,
+    qpos: np.ndarray,
+    xpos: np.ndarray,
+    xmat: np.ndarray,
+    qfrc: np.ndarray,
+) -> int:
+    """Tick k of every active simulation in ``items`` (one kernel state type each,
+    :meth:`_Sim.kernel_item`): the state the batch reached (joint positions, and the
+    end effector as ``MuJoCoArm._advance`` computes it: body position, plus the
+    rotated offset summed in ``matvec``'s order), :func:`_perturbed_arm_tick`, and the
+    joint torque into the batch's ``qfrc_applied``. A tick that ends its run leaves
+    its code in ``bad`` and no torque; returns how many did."""
+    nbad = 0
+    for item in items:
+        sensors, check, drive, pert, ref3, ref_ee, sig, e_row, tau_row, row_ee, row_ee_d, ctrl = item[:12]
+        i, body, off, has_off, ee = item[12:]
+        if not active[i]:
+            continue
+        n = sig.shape[1]
+        q = qpos[i, :n]
+        pos = xpos[i, body]
+        if has_off:
+            matvec(xmat[i, body].reshape((3, 3)), off, ee)
+            for j in range(3):
+                ee[j] = ee[j] + pos[j]
+        else:
+            for j in range(3):
+                ee[j] = pos[j]
+        b = _perturbed_arm_tick(
+            k, q, ee, sensors, check, drive, pert, ref3, ref_ee, sig, e_row, tau_row, row_ee, row_ee_d, ctrl
+        )
+        if b:
+            bad[i] = b
+            nbad += 1
+        else:
+            tau_joint = drive[1]
+            for j in range(n):
+                qfrc[i, j] = tau_joint[j]
+    return nbad
+
+
 def perturbation_state(plant: Any, planned: int) -> PerturbationState | None:
     """The compiled form of a ``PerturbedPlant``'s perturbation for ``planned`` ticks, or
     None where there is none or it has extra delay (that runs the generic tick). Every
@@ -249,6 +298,7 @@ def _warm_up() -> None:
     from ffotsmc_cli.control.controller import VARIANTS, Gains, SlidingModeController
     from ffotsmc_cli.control.pid import PIDController
 
+    List = typed_list()
     one, z3 = np.ones(1), np.zeros(3)
     pos, ring, ering = np.zeros(2, dtype=np.int64), np.zeros((2, 1)), np.zeros((2, 3))
     sensors = SensorState(pos, ring, ring.copy(), ering, one, one, 1.0, True, np.zeros(1, dtype=np.int64), 0)
@@ -262,11 +312,15 @@ def _warm_up() -> None:
         sig = np.zeros((5 + len(ctrl.signals), 1))
         ctrl.bind_output(sig[5:])
         names = tuple(ctrl.signals)
-        _perturbed_arm_tick(
-            0, one, z3, plain(sensors), plain(check), plain(DriveState(one, one.copy())), plain(pert),
+        item = (
+            plain(sensors), plain(check), plain(DriveState(one, one.copy())), plain(pert),
             np.zeros((1, 3, 1)), np.zeros((1, 3)), sig, 5 + names.index("e"), 5 + names.index("tau"),
-            z3.copy(), z3.copy(), plain(ctrl.compiled_part()),
+            z3.copy(), z3.copy(), plain(ctrl.compiled_part()), 0, 0, z3.copy(), True, z3.copy(),
         )  # fmt: skip
+        items = List()
+        items.append(item)
+        _ticks(0, items, np.ones(1, dtype=np.uint8), np.zeros(1, dtype=np.int64), np.zeros((1, 1)),
+               np.zeros((1, 1, 3)), np.zeros((1, 1, 9)), np.zeros((1, 1)))  # fmt: skip
 
 
 class SimpleArm(NamedTuple):
@@ -275,6 +329,13 @@ class SimpleArm(NamedTuple):
 
     sensors: SensorState
     drive: DriveState
+
+
+def typed_list() -> Any:
+    """numba's typed List: a list of kernel items crosses into compiled code as one pointer."""
+    from numba.typed import List
+
+    return List
 
 
 # --- one simulation of the batch ----------------------------------------------------------
@@ -343,8 +404,6 @@ class _Sim:
         (a batch's thread pool left to the garbage collector would be freed in a forked
         child, where its threads do not exist, and hang it)."""
         self._q = self._xpos = self._xrot = None  # type: ignore[assignment]
-        if self.compiled is not None:
-            self._tick_q, self._tick_ee = np.array(self._tick_q), np.array(self._tick_ee)
 
     def reached(self) -> tuple[np.ndarray, np.ndarray]:
         """The true joint positions and end effector of the state the batch reached: what
@@ -367,37 +426,33 @@ class _Sim:
         names = s.writer.joint_signals
         self._e_row, self._tau_row = names.index("e"), names.index("tau")
         self._sensors, self._drive = plain(arm.sensors), plain(arm.drive)
-        self._ref3 = s.ref3
-        self._tick_q, self._tick_ee = np.zeros(self.n), np.zeros(3)  # not read at k = 0
-        self.before = self._before_compiled
-        self.after = self._after_compiled
+        if self._pert is None:  # nothing to add: the tick is _arm_tick's, step for step
+            n = self.n
+            self._pert = plain(
+                PerturbationState(np.zeros((0, 2, n)), np.zeros(n), np.zeros(n), False, np.zeros((0, n)), False, np.zeros(n))
+            )
 
-    def _before_compiled(self, k: int) -> None:
-        s, h, perf = self.session, self.session.h, time.perf_counter
+    def kernel_item(self, i: int) -> tuple[Any, ...]:
+        """This simulation (row ``i`` of the batch) for :func:`_ticks`."""
+        s = self.session
+        return (
+            self._sensors, self._check, self._drive, self._pert, s.ref3, self._ee_ref, s.row_signals,
+            self._e_row, self._tau_row, s.row_ee, s.row_ee_d, self._ctrl, i, self._ee_body,
+            np.asarray(self._off, dtype=np.float64), self._has_offset, self._ee_buf,
+        )  # fmt: skip
+
+    def logged(self, k: int, compute: float) -> None:
+        """The record of compiled tick k (``run/lockstep.py``'s ``_compiled_ticks``)."""
+        s, h = self.session, self.session.h
         sig = s.row_signals
-        c0 = perf()
-        if self._pert is None:
-            bad = _arm_tick(
-                k, self._tick_q, self._tick_ee, self._sensors, self._check, self._drive, self._ref3,
-                self._ee_ref, sig, self._e_row, self._tau_row, s.row_ee, s.row_ee_d, self._ctrl,
-            )  # fmt: skip
-        else:
-            bad = _perturbed_arm_tick(
-                k, self._tick_q, self._tick_ee, self._sensors, self._check, self._drive, self._pert,
-                self._ref3, self._ee_ref, sig, self._e_row, self._tau_row, s.row_ee, s.row_ee_d, self._ctrl,
-            )  # fmt: skip
-        compute = perf() - c0
-        if self.log_ticks:
-            s.writer.write_row(k, k * h, s.row, h, compute, 0.0, False)
-            if s.after_tick is not None:
-                s.after_tick(k, sig[0], s.bound.diag, sig[self._tau_row], s.row_ee, h, compute, 0.0)
-        if bad:
-            self.status = "diverged"
-            self.reason = _why_diverged(bad, k, h, self.limits, sig[0], sig[self._e_row])
+        s.writer.write_row(k, k * h, s.row, h, compute, 0.0, False)
+        if s.after_tick is not None:
+            s.after_tick(k, sig[0], s.bound.diag, sig[self._tau_row], s.row_ee, h, compute, 0.0)
 
-    def _after_compiled(self, k: int) -> None:
-        self._tick_q, self._tick_ee = self.reached()
-        self.done = k + 1
+    def diverged(self, bad: int, k: int) -> None:
+        sig = self.session.row_signals
+        self.status = "diverged"
+        self.reason = _why_diverged(bad, k, self.session.h, self.limits, sig[0], sig[self._e_row])
 
     # The generic loop (run/lockstep.py, _generic_ticks), apply in its two halves.
 
@@ -567,63 +622,104 @@ def _run_group(sims: list[_Sim], threads: int | None, stop: StopFlag) -> None:
 
 
 def _step_group(sims: list[_Sim], batch: Any, qfrc: np.ndarray, substeps: int, stop: StopFlag) -> None:
-    """Tick after tick until every simulation of the batch has ended (module docstring)."""
+    """Tick after tick until every simulation of the batch has ended (module docstring).
+    The compiled simulations tick in one kernel call per state type (:func:`_ticks`),
+    the others one after the other through their Python methods; each simulation's own
+    steps keep the single run's order (tick, record, engine)."""
     import mujoco
+    import numba
     from mujoco.batch import SimulationError
 
     vel = mujoco.mjtStage.mjSTAGE_VEL  # the period ends with mj_step1's stages
     nsim = len(sims)
-    planned = max(s.session.planned for s in sims)
-    running = list(range(nsim))
+    qpos, xpos, xmat = batch.bind("qpos"), batch.bind("xpos"), batch.bind("xmat")
+    List = typed_list()
+    kinds: dict[Any, Any] = {}
+    for i, s in enumerate(sims):
+        if s.compiled is not None:
+            item = s.kernel_item(i)
+            kinds.setdefault(numba.typeof(item), List()).append(item)
+    groups = list(kinds.values())
+    compiled = [i for i, s in enumerate(sims) if s.compiled is not None]
+    logged = [i for i in compiled if sims[i].log_ticks]
+    generic = [i for i, s in enumerate(sims) if s.compiled is None]
+    active = np.ones(nsim, dtype=np.uint8)
+    bad = np.zeros(nsim, dtype=np.int64)
+    ends: dict[int, list[int]] = {}
+    for i, s in enumerate(sims):
+        ends.setdefault(s.session.planned, []).append(i)
+    planned = max(ends)
+    left = nsim
     perf = time.perf_counter
     wall0 = perf()
-    for k in range(planned):
-        if stop.requested:
-            for i in running:
-                sims[i].status, sims[i].reason = "interrupted", f"{stop.requested} after {k} samples"
-                sims[i].wall_s = perf() - wall0
+
+    def end(i: int, done: int, status: str | None = None, reason: str = "") -> None:
+        nonlocal left
+        s = sims[i]
+        if status is not None:
+            s.status, s.reason = status, reason
+        s.done, s.wall_s = done, perf() - wall0
+        active[i] = 0
+        left -= 1
+
+    for k in range(planned + 1):
+        for i in ends.get(k, ()):
+            if active[i]:
+                end(i, k, "completed")
+        if not left:
             return
-        stepping = []
-        for i in running:
+        if stop.requested:
+            for i in np.flatnonzero(active).tolist():
+                end(i, k, "interrupted", f"{stop.requested} after {k} samples")
+            return
+        c0 = perf()
+        nbad = 0
+        for items in groups:
+            nbad += _ticks(k, items, active, bad, qpos, xpos, xmat, qfrc)
+        compute = (perf() - c0) / max(1, len(compiled))  # each simulation's share
+        for i in logged:
+            if active[i]:
+                try:
+                    sims[i].logged(k, compute)
+                except Exception as exc:  # noqa: BLE001 - this run's log failed; the others go on
+                    sims[i].error = exc
+                    bad[i] = 0
+                    end(i, k)
+        if nbad:
+            for i in np.flatnonzero(bad).tolist():
+                code, bad[i] = int(bad[i]), 0
+                if active[i]:
+                    sims[i].diverged(code, k)
+                    end(i, k)
+        for i in generic:
+            if not active[i]:
+                continue
             s = sims[i]
-            if k >= s.session.planned:
-                s.status = "completed"
-            else:
-                try:
-                    s.before(k)
-                except KeyboardInterrupt:
-                    raise
-                except BaseException as exc:  # noqa: BLE001 - this simulation crashed; the others go on
-                    s.error = exc
-                if s.status is None and s.error is None:
-                    qfrc[i, : s.n] = s.arm.joint_torque
-                    stepping.append(i)
-                    continue
-            s.wall_s = perf() - wall0
-        if stepping:
-            # None while every simulation runs: the ids' validation costs more than a step.
-            ids = None if len(stepping) == nsim else np.array(stepping, dtype=np.int32)
             try:
-                batch.step(ids, substeps, vel)
-            except SimulationError as exc:
-                for i in exc.ids.tolist():
-                    sims[i].error = RuntimeError(f"MuJoCo: {batch.error(i)}")
-                    sims[i].wall_s = perf() - wall0
-            for i in stepping:
-                s = sims[i]
-                if s.error is not None:
-                    continue
+                s.before(k)
+            except KeyboardInterrupt:
+                raise
+            except BaseException as exc:  # noqa: BLE001 - this simulation crashed; the others go on
+                s.error = exc
+            if s.status is not None or s.error is not None:
+                end(i, k)
+            else:
+                qfrc[i, : s.n] = s.arm.joint_torque
+        if not left:
+            return
+        ids = None if left == nsim else np.flatnonzero(active).astype(np.int32)
+        try:
+            batch.step(ids, substeps, vel)
+        except SimulationError as exc:
+            for i in exc.ids.tolist():
+                sims[i].error = RuntimeError(f"MuJoCo: {batch.error(i)}")
+                end(i, k)
+        for i in generic:
+            if active[i]:
                 try:
-                    s.after(k)
+                    sims[i].after(k)
                 except KeyboardInterrupt:
                     raise
                 except BaseException as exc:  # noqa: BLE001
-                    s.error = exc
-                    s.wall_s = perf() - wall0
-        running = [i for i in stepping if sims[i].error is None]
-        if not running:
-            return
-    for i in running:
-        sims[i].status = sims[i].status or "completed"
-        sims[i].wall_s = perf() - wall0
-
+                    sims[i].error = exc
+                    end(i, k)
