@@ -566,7 +566,12 @@ def run_batch(
         flag = stop if stop is not None else StopFlag()
         with flag if stop is None else contextlib.nullcontext(), np.errstate(over="ignore", invalid="ignore"):
             for group in groups.values():
-                _run_group([sim for _, sim in group], threads, flag)
+                try:
+                    _run_group([sim for _, sim in group], threads, flag)
+                except Exception as exc:  # noqa: BLE001 - the batch itself failed: its runs crashed
+                    for _, sim in group:
+                        if sim.status is None and sim.error is None:
+                            sim.error = exc
     finally:
         # Every session is closed with how it ended, whatever ended this call.
         for i, sim in sims:
