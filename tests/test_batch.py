@@ -249,10 +249,13 @@ def test_no_batch_outlives_its_runs(tmp_path):
     gc.disable()
     try:
         run_batch([BatchRun(exp, text, "PID", tmp_path / f"{i}.mcap") for i in range(2)], threads=2)
-        held = [
-            o for o in gc.get_objects()
-            if isinstance(o, dict) and any(isinstance(v, np.ndarray) and of_batch(v) for v in o.values())
-        ]  # fmt: skip
+        held = []
+        for o in gc.get_objects():
+            try:
+                if isinstance(o, dict) and any(type(v) is np.ndarray and of_batch(v) for v in list(o.values())):
+                    held.append(o)
+            except ReferenceError:  # a dead weak proxy among some other module's values
+                continue
     finally:
         gc.enable()
     assert held == []

@@ -76,11 +76,12 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
+from numba.typed import List
 
 import ffotsmc_cli.config as C
 from ffotsmc_cli.analysis.mae import mae_deg_mm, peak_deg_mm
 from ffotsmc_cli.control.base import controller_applied, controller_step, plain
-from ffotsmc_cli.jit import kernel, warm_up_with
+from ffotsmc_cli.jit import kernel
 from ffotsmc_cli.linalg import matvec
 from ffotsmc_cli.plants.arm_model import DriveState, SensorState, drive_clip, sense
 from ffotsmc_cli.run.lockstep import CheckState, _why_diverged, compiled_tick_parts
@@ -292,35 +293,18 @@ def perturbation_state(plant: Any, planned: int) -> PerturbationState | None:
     )
 
 
-@warm_up_with
-def _warm_up() -> None:
-    from ffotsmc_cli.control.adrc import ADRCController
-    from ffotsmc_cli.control.controller import VARIANTS, Gains, SlidingModeController
-    from ffotsmc_cli.control.pid import PIDController
+@kernel
+def _items_of(first: Any) -> Any:
+    """A typed List of kernel items holding ``first``. Made in compiled code, which numba
+    caches: a typed List made in Python compiles its methods anew in every process."""
+    out = List()
+    out.append(first)
+    return out
 
-    List = typed_list()
-    one, z3 = np.ones(1), np.zeros(3)
-    pos, ring, ering = np.zeros(2, dtype=np.int64), np.zeros((2, 1)), np.zeros((2, 3))
-    sensors = SensorState(pos, ring, ring.copy(), ering, one, one, 1.0, True, np.zeros(1, dtype=np.int64), 0)
-    check = CheckState(np.ones((3, 1)), np.zeros((1, 1)), np.zeros((1, 3)))
-    pert = PerturbationState(np.zeros((1, 2, 1)), one, one, True, np.zeros((1, 1)), True, one.copy())
-    for ctrl in (
-        SlidingModeController(VARIANTS["FFOTSMCSPO"], Gains(one, one, one, one, one, one, one), 0.002),
-        PIDController(one, one, one, one, one, one, 0.002),
-        ADRCController(one, one, one, one, 0.002),
-    ):
-        sig = np.zeros((5 + len(ctrl.signals), 1))
-        ctrl.bind_output(sig[5:])
-        names = tuple(ctrl.signals)
-        item = (
-            plain(sensors), plain(check), plain(DriveState(one, one.copy())), plain(pert),
-            np.zeros((1, 3, 1)), np.zeros((1, 3)), sig, 5 + names.index("e"), 5 + names.index("tau"),
-            z3.copy(), z3.copy(), plain(ctrl.compiled_part()), 0, 0, z3.copy(), True, z3.copy(),
-        )  # fmt: skip
-        items = List()
-        items.append(item)
-        _ticks(0, items, np.ones(1, dtype=np.uint8), np.zeros(1, dtype=np.int64), np.zeros((1, 1)),
-               np.zeros((1, 1, 3)), np.zeros((1, 1, 9)), np.zeros((1, 1)))  # fmt: skip
+
+@kernel
+def _add_item(items: Any, item: Any) -> None:
+    items.append(item)
 
 
 class SimpleArm(NamedTuple):
@@ -329,13 +313,6 @@ class SimpleArm(NamedTuple):
 
     sensors: SensorState
     drive: DriveState
-
-
-def typed_list() -> Any:
-    """numba's typed List: a list of kernel items crosses into compiled code as one pointer."""
-    from numba.typed import List
-
-    return List
 
 
 # --- one simulation of the batch ----------------------------------------------------------
@@ -638,12 +615,15 @@ def _step_group(sims: list[_Sim], batch: Any, qfrc: np.ndarray, substeps: int, s
     vel = mujoco.mjtStage.mjSTAGE_VEL  # the period ends with mj_step1's stages
     nsim = len(sims)
     qpos, xpos, xmat = batch.bind("qpos"), batch.bind("xpos"), batch.bind("xmat")
-    List = typed_list()
     kinds: dict[Any, Any] = {}
     for i, s in enumerate(sims):
         if s.compiled is not None:
             item = s.kernel_item(i)
-            kinds.setdefault(numba.typeof(item), List()).append(item)
+            key = numba.typeof(item)
+            if key in kinds:
+                _add_item(kinds[key], item)
+            else:
+                kinds[key] = _items_of(item)
     groups = list(kinds.values())
     compiled = [i for i, s in enumerate(sims) if s.compiled is not None]
     logged = [i for i in compiled if sims[i].log_ticks]
@@ -655,6 +635,9 @@ def _step_group(sims: list[_Sim], batch: Any, qfrc: np.ndarray, substeps: int, s
         ends.setdefault(s.session.planned, []).append(i)
     planned = max(ends)
     left = nsim
+    none = np.zeros(nsim, dtype=np.uint8)
+    for items in groups:  # compiled (or loaded) before the first tick: nothing is active
+        _ticks(0, items, none, bad, qpos, xpos, xmat, qfrc)
     perf = time.perf_counter
     wall0 = perf()
 
