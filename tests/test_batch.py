@@ -12,6 +12,11 @@ the others go on); batches of 1 and of several simulations, on 1 and 2 threads.
 
 from __future__ import annotations
 
+import signal
+import subprocess
+import sys
+import time
+
 import numpy as np
 import pytest
 
@@ -259,3 +264,31 @@ def test_no_batch_outlives_its_runs(tmp_path):
     finally:
         gc.enable()
     assert held == []
+
+
+@pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_signal_ends_every_run_of_a_batched_compare_with_its_log_closed(tmp_path, sig, code):
+    """SIGINT or SIGTERM to ``compare`` of a MuJoCo config (one batch, one process) ends
+    every run "interrupted" at the same tick, each log closed, and the exit code says
+    which signal it was."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ffotsmc_cli.cli", "compare", str(CONFIG), "--variants", "SMCSPO,PID",
+         "--set", "run.duration_s=600", "--log-dir", str(tmp_path / "logs"), "-q", "--format", "json"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while sum(p.stat().st_size for p in tmp_path.glob("logs/*/*.mcap")) < 2_000_000:
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+            time.sleep(0.1)
+        proc.send_signal(sig)
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == code, stderr
+    assert "Traceback" not in stderr
+    logs = sorted(tmp_path.glob("logs/*/*.mcap"))
+    assert [p.stem for p in logs] == ["PID", "SMCSPO"]
+    ends = [read_log(p) for p in logs]
+    assert all(log.status == "interrupted" and log.end["reason"].startswith(sig.name) for log in ends)
+    assert ends[0].samples == ends[1].samples > 0
