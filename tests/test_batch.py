@@ -188,7 +188,7 @@ def test_a_mujoco_sweep_in_batches_writes_the_rows_of_single_runs(tmp_path):
     run_sweep(sweep, tmp_path / "single.sqlite", jobs=2, progress=False, batch=1)
     run_sweep(sweep, tmp_path / "auto.sqlite", jobs=2, progress=False, keep_logs=tmp_path / "logs")
     ends = [read_log(p).end["batch"] for p in sorted((tmp_path / "logs").glob("*.mcap"))]
-    assert len(ends) == 9 and all(e.startswith(("5 simulations on 1 ", "4 simulations on 1 ")) for e in ends)
+    assert len(ends) == 9 and all(e.startswith(("5 simulations on 1 thread ", "4 simulations on 1 thread ")) for e in ends)
     run_sweep(sweep, tmp_path / "four.sqlite", jobs=1, progress=False, batch=4)
     single = _rows(tmp_path / "single.sqlite")
     assert len(single) == 9 and all(r["status"] == "completed" for r in single)
@@ -292,3 +292,21 @@ def test_a_signal_ends_every_run_of_a_batched_compare_with_its_log_closed(tmp_pa
     ends = [read_log(p) for p in logs]
     assert all(log.status == "interrupted" and log.end["reason"].startswith(sig.name) for log in ends)
     assert ends[0].samples == ends[1].samples > 0
+
+
+def test_a_mujoco_sweep_on_dask_runs_batches_with_the_rows_of_single_runs(tmp_path):
+    """On a Dask cluster a task is a batch of runs; the rows are the per-run path's."""
+    from distributed import LocalCluster
+
+    from ffotsmc_cli.sweep import run_sweep
+
+    sweep = _mujoco_sweep(tmp_path, samples=2)
+    run_sweep(sweep, tmp_path / "single.sqlite", jobs=1, progress=False, batch=1)
+    with LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+    ) as cluster:
+        run_sweep(sweep, tmp_path / "dask.sqlite", scheduler=cluster.scheduler_address, progress=False, batch=4,
+                  keep_logs=tmp_path / "logs")  # fmt: skip
+    assert _rows(tmp_path / "dask.sqlite") == _rows(tmp_path / "single.sqlite")
+    ends = sorted(read_log(p).end["batch"] for p in (tmp_path / "logs").glob("*.mcap"))
+    assert ends == ["2 simulations on 1 thread (mujoco.batch)"] * 2 + ["4 simulations on 1 thread (mujoco.batch)"] * 4

@@ -582,7 +582,7 @@ def _run_group(sims: list[_Sim], threads: int | None, stop: StopFlag) -> None:
     arms = [s.arm for s in sims]
     threads = threads or default_threads(nsim)
     for s in sims:
-        s.note = f"{nsim} simulations on {threads} threads (mujoco.batch)"
+        s.note = f"{nsim} simulations on {threads} thread{'s' if threads > 1 else ''} (mujoco.batch)"
     batch = Batch(arms[0].model, nsim, threads, persistent=True)
     batch.set_models([a.model for a in arms])
     spec = mujoco.mjtState.mjSTATE_INTEGRATION
