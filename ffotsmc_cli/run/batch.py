@@ -19,8 +19,9 @@ thread count. This module runs N such runs in lock-step in one process:
 Exactly the numbers of a single run. Every simulation is a :class:`Session`
 made by ``run.setup.prepare`` (its plant, controller, reference, perturbation
 and log writer), and its ticks are the single run's (``run/lockstep.py``): the
-compiled tick ``_arm_tick`` where plant and controller declare compiled parts
-(and its perturbed form, below), else the generic loop's calls, with ``apply`` in its two halves
+steps of the compiled tick ``_arm_tick`` where the controller declares a compiled
+part (:func:`_perturbed_arm_tick`, which without a perturbation is ``_arm_tick``
+step for step), else the generic loop's calls, with ``apply`` in its two halves
 (``SimulatedArm.actuate`` / ``sampled``, which ``apply`` itself is made of). Only
 the engine's period moves into the batch: the torque the drive wrote into the
 arm's ``qfrc_applied`` is copied into the simulation's state row, and the joint
@@ -33,8 +34,8 @@ simulation runs on its own arm's compiled model (``Batch.set_models``), so
 whatever the config changes in the model (payload, link-mass scale, friction,
 rotor inertia) is that simulation's own, and its state starts as the arm's reset
 left it (``mj_getState``). ``tests/test_batch.py`` checks every logged signal
-and the tables against single runs, to the bit, for several controllers, a
-perturbation, batch sizes 1 and 3 and 1 and 2 threads.
+and the tables against single runs, to the bit, for several controllers,
+perturbations, batch sizes 1 and 6 and 1 and 2 threads.
 
 A perturbed arm (``plants/perturbed.py``) without extra delay runs compiled too
 (:func:`_perturbed_arm_tick`): its noise draws and external torque are drawn at

@@ -21,6 +21,13 @@ it reruns the worker's tasks elsewhere (``distributed.scheduler.allowed-failures
 row. The workers need ``ffotsmc`` installed (same version) and the base config at
 the same path (docs/sweeps.md).
 
+**Batches**: on a MuJoCo base config the runs go to the workers in batches
+(:class:`TaskBatch`, :func:`batch_units`; ``run/batch.py``), a batch a unit of
+work on either executor: one per local worker by default (at most
+:data:`AUTO_BATCH_MAX` runs), or ``--batch N``. A batch's rows are the rows its
+runs would give one at a time; a worker that dies takes its batch with it, and
+the batch is given again, as a run is.
+
 Ctrl-C or SIGTERM stops handing out runs, asks the running ones to stop (they
 close their logs as "interrupted"; such runs are not written, so ``--resume``
 runs them again) and returns within a few seconds.
