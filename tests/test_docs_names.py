@@ -45,9 +45,12 @@ CLI_COMMANDS = {
     "replay",
     "export",
     "identify",
+    "init",
     "emulate",
     "sweep",
     "tune",
+    "reproduce",
+    "report",
 }
 #: The statuses a run's log closes with.
 RUN_STATUSES = {"completed", "interrupted", "diverged", "safety_stop", "crashed"}

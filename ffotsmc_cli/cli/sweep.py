@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 from typer.core import TyperGroup
 
-from ffotsmc_cli.cli.common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_RUN_FAILED, fail
+from ffotsmc_cli.cli.common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_RUN_FAILED, check_scheduler, fail
 
 
 class _RunByDefault(TyperGroup):
@@ -79,6 +79,7 @@ def sweep_run(
         raise fail("--resume and --force: choose one")
     if scheduler is not None and jobs is not None:
         raise fail("--jobs is for the local pool; a Dask cluster has its own workers")
+    check_scheduler(scheduler)
     try:
         check_jobs(jobs)
         sweep = load_sweep(resolve_config(sweep_file))
@@ -140,21 +141,44 @@ def sweep_report(
         None, "--row", metavar="TEXT", help="Plot one row (joint1, x, ...) instead of all."
     ),
     force: bool = typer.Option(False, "--force", help="Replace the --plot picture if it exists."),
+    metric: str = typer.Option(
+        "mae",
+        "--metric",
+        metavar="TEXT",
+        help="The quantity to report: mae, peak, or a metric the sweep recorded ([sweep] metrics).",
+    ),
+    versus: str | None = typer.Option(
+        None,
+        "--versus",
+        metavar="TEXT",
+        help="With --plot: every run as a point, this quantity (x) against --metric (y), "
+        "e.g. --metric chattering --versus mae.",
+    ),
 ) -> None:
     """Medians with bootstrap intervals, paired win rates and ratios, and where the paper's ranking holds."""
     from ffotsmc_cli.config import ConfigError
-    from ffotsmc_cli.sweep.report import build_report, plot_report, render_report
+    from ffotsmc_cli.sweep.report import build_report, plot_report, plot_versus, render_report
     from ffotsmc_cli.sweep.store import ResultStore
 
     if fmt not in ("table", "markdown", "csv", "json"):
         raise fail(f"--format: expected table, markdown, csv or json, got {fmt!r}")
+    if versus is not None and plot is None:
+        raise fail("--versus: draws a plot; give --plot FILE.png")
     try:
         store = ResultStore.open_existing(results)
     except ConfigError as exc:
         raise fail(str(exc)) from None
     try:
-        rep = build_report(store)
-        text = render_report(rep, fmt)
+        try:
+            rep = build_report(store, metric)
+            text = render_report(rep, fmt)
+        except (ValueError, KeyError, TypeError, AttributeError, IndexError) as exc:
+            if isinstance(exc, ValueError) and str(exc).startswith("--metric"):
+                raise fail(str(exc)) from None
+            # JSON of the file's own tables that is not what the sweep wrote (edited, damaged)
+            why = " ".join(str(exc).split())[:120]
+            what = f"{type(exc).__name__}: {why}"
+            raise fail(f"{results}: a results file with damaged contents ({what})") from None
         if out is None:
             typer.echo(text, nl=False)
         else:
@@ -172,7 +196,10 @@ def sweep_report(
             if plot.exists() and not force:
                 raise fail(f"--plot: {plot} exists; give --force to replace it")
             try:
-                plot_report(store, plot, row, force)
+                if versus is not None:
+                    plot_versus(store, plot, metric, versus, row, force)
+                else:
+                    plot_report(store, plot, row, force, metric)
             except FileExistsError:
                 raise fail(f"--plot: {plot} exists; give --force to replace it") from None
             except ValueError as exc:

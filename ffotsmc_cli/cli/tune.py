@@ -8,7 +8,8 @@ from typing import Any
 
 import typer
 
-from ffotsmc_cli.cli.common import EXIT_INTERRUPTED, EXIT_RUN_FAILED, SET_HELP, fail
+from ffotsmc_cli.cli.common import EXIT_INTERRUPTED, EXIT_RUN_FAILED, SET_HELP, check_scheduler, fail
+from ffotsmc_cli.files import folder_problem
 
 
 def tune(  # noqa: PLR0913 - one option per knob of a tuning
@@ -30,7 +31,11 @@ def tune(  # noqa: PLR0913 - one option per knob of a tuning
     space: Path | None = typer.Option(None, "--space", help="Search space: a TOML file with [tune.space]."),
     sets: list[str] = typer.Option([], "--set", help=SET_HELP + " Fixed for every trial."),
     objective: str = typer.Option(
-        "mean", "--objective", help="'mean' over the MAE rows, or one row (joint1, z)."
+        "ratio",
+        "--objective",
+        help="'ratio': geometric mean over the rows of MAE / the config's gains' MAE (dimensionless); "
+        "a weighted ratio of metrics, e.g. 'mae:1,chattering:0.5'; 'mean': the mean MAE over the "
+        "rows (deg and mm added); or one row (joint1, z). See docs/tuning.md.",
     ),
     sweep: str | None = typer.Option(
         None, "--sweep", help="Robust tuning: draw this sweep file's random axes for every trial."
@@ -87,6 +92,7 @@ def tune(  # noqa: PLR0913 - one option per knob of a tuning
         raise fail(f"--format: expected table, markdown, csv or json, got {fmt!r}")
     if sweep is None and (draws != 8 or robust != "mean"):
         raise fail("--draws and --robust go with --sweep FILE")
+    check_scheduler(scheduler)
     try:
         from ffotsmc_cli.sweep.runner import check_jobs
 
@@ -104,17 +110,23 @@ def tune(  # noqa: PLR0913 - one option per knob of a tuning
     for target in targets.values():
         if target.exists() and not force:
             raise fail(f"--out: {target} exists; give --force to replace it")
+        problem = folder_problem(target.parent)  # before the first trial, not after the last
+        if problem is not None:
+            raise fail(f"--out: {target}: {problem}")
     if storage is None:
         storage = _default_storage(exp)
+    from ffotsmc_cli.tune.study import TPE_STARTUP_TRIALS
+
+    random_search = trials <= TPE_STARTUP_TRIALS
     results: dict[str, Any] = {}
     for v in names:
         results[v] = _tune_one(
             path, v, params[v], fixed, obj, trials, seed, storage,
             _study_name(study, v, len(names)), pruner, jobs, scheduler,
-            targets[v], plot if not many else None, force, quiet, batch,
+            targets[v], plot if not many else None, force, quiet, random_search, batch,
         )  # fmt: skip
     if len(names) > 1 or variants is not None:
-        _comparison(path, exp, fixed, names, results, targets, fmt, jobs)
+        _comparison(path, exp, fixed, names, results, targets, fmt, jobs, random_search)
 
 
 def _study_name(given: str | None, variant: str, n_variants: int) -> str | None:
@@ -140,7 +152,7 @@ def _plan(config, variant, variants, sets, space, objective, sweep, draws, robus
     from ffotsmc_cli.config.overrides import parse_overrides
     from ffotsmc_cli.plants.base import KINEMATICS, plant_class
     from ffotsmc_cli.run.controllers import own_label, resolve, variant_list
-    from ffotsmc_cli.tune.objective import Objective, parse_objective, robust_draws
+    from ffotsmc_cli.tune.objective import OBJECTIVES, Objective, parse_objective, robust_draws
     from ffotsmc_cli.tune.space import check_space, default_space, load_space
 
     path = resolve_config(config).resolve() if resolve_config(config).exists() else resolve_config(config)
@@ -168,22 +180,22 @@ def _plan(config, variant, variants, sets, space, objective, sweep, draws, robus
         if not params[v]:
             raise ConfigError(f"tune: nothing to tune for {v} (give --space)")
         check_space(params[v], path, fixed, v)
-    row, robust = parse_objective(objective, robust)
+    row, robust, weights = parse_objective(objective, robust)
     rows = [f"joint{i + 1}" for i in range(exp.n_joints)]
     rows += ["x", "y", "z"] if KINEMATICS in cls.capabilities else []
-    if row != "mean" and row not in rows:
-        raise ConfigError(f"--objective: no row {row!r}; expected mean or one of {', '.join(rows)}")
+    if row not in OBJECTIVES and row not in rows:
+        raise ConfigError(f"--objective: no row {row!r}; expected ratio, mean or one of {', '.join(rows)}")
     if sweep is not None:
         ovs = robust_draws(sweep, draws, list(dict.fromkeys(p.key for ps in params.values() for p in ps)))
-        obj = Objective(row, robust, ovs, sweep)
+        obj = Objective(row, robust, ovs, sweep, weights=weights)
     else:
-        obj = Objective(row)
+        obj = Objective(row, weights=weights)
     return path, exp, names, params, fixed, obj
 
 
 def _tune_one(  # noqa: PLR0913
     path, variant, params, fixed, obj, trials, seed, storage, study_name, pruner, jobs, scheduler,
-    target, plot, force, quiet, batch=None,
+    target, plot, force, quiet, random_search=False, batch=None,
 ):  # noqa: ANN001, ANN202  # fmt: skip
     from ffotsmc_cli.config import ConfigError
     from ffotsmc_cli.tune.output import best_config_text, best_trial, best_trials_table, counts, importances
@@ -208,6 +220,15 @@ def _tune_one(  # noqa: PLR0913
         outcome = run_study(spec, jobs=jobs, scheduler=scheduler, on_trial=on_trial, batch=batch)
     except ConfigError as exc:
         raise fail(str(exc)) from None
+    if random_search:  # after the study opened: a bad --storage stays one line
+        from ffotsmc_cli.tune.study import TPE_STARTUP_TRIALS
+
+        typer.echo(
+            f"warning: --trials {trials} is within TPE's {TPE_STARTUP_TRIALS} random start-up trials: "
+            f"{variant}'s is a random search (no importances; give --trials {TPE_STARTUP_TRIALS + 20} "
+            "or more to tune)",
+            err=True,
+        )
     st = outcome.study
     c = counts(st, trials)
     typer.echo(f"study      {study_name} in {storage}")
@@ -235,7 +256,7 @@ def _tune_one(  # noqa: PLR0913
     typer.echo(f"best       {best.value:.6g} (trial {best.number}): {obj.describe()}")
     typer.echo("best trials:")
     typer.echo(best_trials_table(spec, st), nl=False)
-    imp, why = importances(st)
+    imp, why = ({}, f"a random search: {trials} trials") if random_search else importances(st)
     typer.echo("importance " + (", ".join(f"{k} {v:.2f}" for k, v in imp.items()) if imp else f"n/a ({why})"))
     try:
         text = best_config_text(spec, st, target)
@@ -257,15 +278,19 @@ def _tune_one(  # noqa: PLR0913
     return {"study": st, "best": best, "config": first, "wall_s": outcome.wall_s, "counts": c}
 
 
-def _comparison(path, exp, fixed, names, results, targets, fmt, jobs) -> None:  # noqa: ANN001, PLR0913
-    """The tuning summary, then the MAE tables with the config's gains and tuned."""
+def _comparison(  # noqa: PLR0913
+    path, exp, fixed, names, results, targets, fmt, jobs, random_search=False
+) -> None:  # noqa: ANN001  # fmt: skip
+    """The tuning summary, then the MAE tables with the config's gains and tuned (below
+    TPE's start-up trials: the best of a random search, and said so)."""
     from ffotsmc_cli.analysis.mae import build_table, mae_for_table, render
     from ffotsmc_cli.config import ConfigError, load_experiment
     from ffotsmc_cli.run.compare import run_variants
     from ffotsmc_cli.tune.compare import run_configs
 
-    typer.echo("\ntuning summary (objective per variant: the config's gains, tuned):")
-    typer.echo(f"{'variant':12s}{'config':>12s}{'tuned':>12s}{'ratio':>8s}  trials  wall s")
+    best_name = "best" if random_search else "tuned"
+    typer.echo(f"\ntuning summary (objective per variant: the config's gains, {best_name}):")
+    typer.echo(f"{'variant':12s}{'config':>12s}{best_name:>12s}{'ratio':>8s}  trials  wall s")
     for v in names:
         r = results[v]
         cfg = r["config"].value if r["config"] is not None and r["config"].value is not None else float("nan")
@@ -283,11 +308,15 @@ def _comparison(path, exp, fixed, names, results, targets, fmt, jobs) -> None:  
         tuned = run_configs(loaded, jobs=jobs).results
     except ConfigError as exc:
         raise fail(str(exc)) from None
-    for title, res in (("shared gains (the config's)", shared), ("each variant tuned (same budget)", tuned)):
+    own = "each variant tuned (same budget)"
+    if random_search:
+        own = "each variant's best of a random search (same budget)"
+    for title, res in (("shared gains (the config's)", shared), (own, tuned)):
         table = build_table({r.variant: mae_for_table(r.status, r.mae) for r in res}, res[0].revolute or None)
         typer.echo(f"\nMAE, {title}:")
         typer.echo(render(table, fmt), nl=False)
-    typer.echo("\nreproduce the tuned table: ffotsmc compare " + " ".join(str(targets[v]) for v in names))
+    which = "last" if random_search else "tuned"
+    typer.echo(f"\nreproduce the {which} table: ffotsmc compare " + " ".join(str(targets[v]) for v in names))
 
 
 def register(app: typer.Typer) -> None:

@@ -28,11 +28,11 @@ from pydantic import BaseModel
 
 from ffotsmc_cli.config.overrides import Override, apply_overrides
 from ffotsmc_cli.config.types import MAX_CSV_BYTES, ConfigError
-from ffotsmc_cli.files import open_regular
+from ffotsmc_cli.files import open_regular, path_problem
 from ffotsmc_cli.logs.integrity import MAX_ATTACHMENT
 
 #: Names of config fields that hold the path of a file the run reads.
-PATH_FIELDS = ("file", "urdf", "dbc")
+PATH_FIELDS = ("file", "urdf", "model", "dbc")
 INPUT_PREFIX = "input/"
 #: A key of the ``inputs`` metadata: a dotted config key ending in a file field.
 _INPUT_KEY = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*\.(" + "|".join(PATH_FIELDS) + ")")
@@ -49,6 +49,8 @@ def input_files(exp: BaseModel) -> dict[str, Path]:
             for name in type(model).model_fields:
                 value = getattr(model, name)
                 key = f"{prefix}{name}"
+                if name == "urdf" and getattr(model, "model", None):
+                    continue  # plant.model given: plant.urdf is only its unused default
                 if name in PATH_FIELDS and isinstance(value, str) and Path(value).is_file():
                     out[key] = Path(value)
                 else:
@@ -157,7 +159,8 @@ def config_from_log(log: Any, folder: Path) -> tuple[dict[str, Any], list[str]]:
         key = _input_key(log, raw_key)
         original = Path(str(entry.get("path", "")))
         sha = str(entry.get("sha256", ""))
-        if str(original) and _same_file(original, sha):
+        # a path no file can have (a NUL byte, a name too long) is a file that is gone
+        if str(original) and path_problem(str(entry.get("path", ""))) is None and _same_file(original, sha):
             overrides.append(Override(key, "=", str(original)))
             continue
         name = entry.get("attachment")

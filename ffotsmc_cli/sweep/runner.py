@@ -36,6 +36,7 @@ runs them again) and returns within a few seconds.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import shutil
 import signal
@@ -72,6 +73,9 @@ class Task:
     #: Folder for the run's MCAP log when logs are kept, else None (a temporary file).
     log_dir: str | None
     sweep_name: str
+    #: Metrics besides the MAE and the peak error (``analysis/metrics.py``: chattering,
+    #: effort, settling, ...), computed from the run's log before it is removed.
+    metrics: tuple[str, ...] = ()
 
 
 def run_task(task: Task) -> dict[str, Any]:
@@ -105,6 +109,7 @@ def _run_task(task: Task) -> dict[str, Any]:
             config_label=f"sweep {task.sweep_name} point {task.point}",
             overwrite=True,
         )
+        extra = _metrics(task.metrics, res, log_path)
     except ConfigError as exc:
         return row | {"status": "failed", "reason": f"config: {exc}"}
     except Exception as exc:  # noqa: BLE001 - the run's own failure is a row, not a crash of the sweep
@@ -112,7 +117,7 @@ def _run_task(task: Task) -> dict[str, Any]:
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
-    return row | _result_fields(res, log_path if task.log_dir is not None else None)
+    return row | extra | _result_fields(res, log_path if task.log_dir is not None else None)
 
 
 def _log_path(task: Task, tmp: str) -> Path:
@@ -135,6 +140,26 @@ def _result_fields(res: Any, log_path: Path | None) -> dict[str, Any]:
         "mae": res.mae,
         "max_error": res.peak,
     }
+
+
+def _metrics(names: Sequence[str], res: Any, log_path: Path) -> dict[str, Any]:
+    """``{"metrics": {metric: {row: value or None}}}`` of a completed run's log (empty
+    for none asked, or a run that did not complete: it is a loss whatever it measured)."""
+    wanted = [m for m in names if m != "mae"]
+    if not wanted or res.status != "completed":
+        return {}
+    from ffotsmc_cli.analysis.metrics import run_rows
+    from ffotsmc_cli.logs import read_log
+
+    rows = run_rows(read_log(log_path), wanted)
+    return {"metrics": {m: {r: _finite_or_none(v) for r, v in rows.get(m, {}).items()} for m in wanted}}
+
+
+def _finite_or_none(v: Any) -> Any:
+    if v is None:
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else ("inf" if v == math.inf else None)
 
 
 # --- batches: many runs of a MuJoCo base config in one mujoco.batch (run/batch.py) ----------
@@ -184,18 +209,25 @@ def _run_task_batch(unit: TaskBatch) -> list[dict[str, Any]]:
                 continue
             path = _log_path(t, tmp)
             label = f"sweep {t.sweep_name} point {t.point}"
-            # A row needs no ticks in the log (its tables come from the run's tick check):
-            # only kept logs get them.
-            run = BatchRun(exp, text, t.variant, path, label, overwrite=True, log_ticks=t.log_dir is not None)
-            runs.append((len(rows) - 1, run, path if t.log_dir is not None else None))
+            # The MAE and peak of a row need no ticks in the log (they come from the run's
+            # tick check): only kept logs, and the other metrics, which are read from it.
+            ticks = t.log_dir is not None or any(m != "mae" for m in t.metrics)
+            run = BatchRun(exp, text, t.variant, path, label, overwrite=True, log_ticks=ticks)
+            runs.append((len(rows) - 1, run, t))
         done = run_batch([r for _, r, _ in runs], threads=1)
-        for (i, _, kept), res in zip(runs, done, strict=True):
+        for (i, run, t), res in zip(runs, done, strict=True):
             if isinstance(res, ConfigError):
                 rows[i] |= {"status": "failed", "reason": f"config: {res}"}
-            elif isinstance(res, BaseException):
+                continue
+            if not isinstance(res, BaseException):
+                try:
+                    extra = _metrics(t.metrics, res, Path(run.log_path))
+                except Exception as exc:  # noqa: BLE001 - as run_task: the run's failure is a row
+                    res = exc
+            if isinstance(res, BaseException):
                 rows[i] |= {"status": "crashed", "reason": f"{type(res).__name__}: {res}"}
             else:
-                rows[i] |= _result_fields(res, kept)
+                rows[i] |= extra | _result_fields(res, Path(run.log_path) if t.log_dir is not None else None)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return rows

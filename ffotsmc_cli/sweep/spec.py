@@ -37,12 +37,13 @@ from __future__ import annotations
 import hashlib
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, field_validator, model_validator
 
 from ffotsmc_cli.config.overrides import Override, check_key
 from ffotsmc_cli.config.types import ConfigError
@@ -89,23 +90,29 @@ class GridAxis(_Axis):
     values: list[Any] = Field(min_length=1)
 
 
+#: A number, never a boolean (``low = true`` is no bound).
+Number = Annotated[float, Strict()]
+
+
 class UniformAxis(_Axis):
     distribution: Literal["uniform"]
-    low: float
-    high: float
+    low: Number
+    high: Number
     seed: int | None = Field(None, ge=0)
 
     @model_validator(mode="after")
     def _order(self) -> UniformAxis:
         if not self.low < self.high:
             raise ValueError(f"low must be below high, given low = {self.low}, high = {self.high}")
+        if not math.isfinite(self.high - self.low):  # numpy cannot draw from it
+            raise ValueError(f"high - low overflows, given low = {self.low}, high = {self.high}")
         return self
 
 
 class NormalAxis(_Axis):
     distribution: Literal["normal"]
-    mean: float
-    std: float = Field(gt=0)
+    mean: Number
+    std: Number = Field(gt=0)
     seed: int | None = Field(None, ge=0)
 
 
@@ -113,8 +120,8 @@ class LognormalAxis(_Axis):
     """exp(N(mean, sigma^2)), as numpy's ``lognormal(mean, sigma)``: the median is exp(mean)."""
 
     distribution: Literal["lognormal"]
-    mean: float
-    sigma: float = Field(gt=0)
+    mean: Number
+    sigma: Number = Field(gt=0)
     seed: int | None = Field(None, ge=0)
 
 
@@ -140,6 +147,17 @@ class SweepTable(_Strict):
     variants: list[str] | Literal["all"] = "all"
     samples: int | None = Field(None, ge=1, le=MAX_POINTS)
     seed: int = Field(0, ge=0, lt=2**63)
+    #: Metrics besides the MAE and the peak error, computed for every run
+    #: (``compare --metrics`` names: chattering, effort, settling, ...); ``sweep report
+    #: --metric`` reports any of them.
+    metrics: list[str] = Field(default_factory=list)
+
+    @field_validator("metrics")
+    @classmethod
+    def _metrics(cls, v: list[str]) -> list[str]:
+        from ffotsmc_cli.analysis.metrics import expand
+
+        return [m for m in expand(v) if m != "mae"] if v else []
 
     @field_validator("variants", mode="before")
     @classmethod
@@ -189,6 +207,8 @@ class Sweep:
     fixed: list[Override]
     grid: list[GridAxis]
     random: list[RandomAxis]
+    #: Metrics computed per run besides the MAE and the peak error.
+    metrics: list[str] = field(default_factory=list)
 
     @property
     def fingerprint(self) -> str:
@@ -339,17 +359,19 @@ def load_sweep(path: str | Path) -> Sweep:
         fixed=fixed,
         grid=grid,
         random=random,
+        metrics=list(s.metrics),
     )
     if sweep.n_points > MAX_POINTS:
         raise ConfigError(f"{p}: {sweep.n_points} points; at most {MAX_POINTS}")
     return sweep
 
 
-def check_sweep(sweep: Sweep) -> str:
+def check_sweep(sweep: Sweep, on_point: Callable[[int], None] | None = None) -> str:
     """Validate the base config at every point before anything runs (one line on failure).
 
     Returns the plant type. A wall-clock (hardware) plant is refused: a sweep runs
     hundreds of experiments, in parallel, which one real arm cannot do.
+    ``on_point(i)`` is called after the i-th point is validated (progress).
     """
     from ffotsmc_cli.config.experiment import load_experiment
     from ffotsmc_cli.plants.base import plant_class
@@ -357,7 +379,7 @@ def check_sweep(sweep: Sweep) -> str:
     from ffotsmc_cli.run.setup import make_trajectory
 
     plant_type = ""
-    for point in sweep.points():
+    for i, point in enumerate(sweep.points()):
         try:
             exp, _ = load_experiment(sweep.base, point.overrides)
             make_trajectory(exp)
@@ -376,4 +398,6 @@ def check_sweep(sweep: Sweep) -> str:
                 )
         except ValueError as exc:
             raise ConfigError(f"{sweep.path}: plant.type: {exc}") from None
+        if on_point is not None:
+            on_point(i)
     return plant_type

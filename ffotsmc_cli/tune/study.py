@@ -47,7 +47,7 @@ from ffotsmc_cli.config.overrides import Override
 from ffotsmc_cli.config.types import ConfigError
 from ffotsmc_cli.run.setup import StopFlag
 from ffotsmc_cli.sweep.runner import LocalPool, Task, batch_units, run_dask, run_unit
-from ffotsmc_cli.tune.objective import Objective, rows_score
+from ffotsmc_cli.tune.objective import Objective, quantities, rows_score
 from ffotsmc_cli.tune.space import Param
 
 #: Seconds between heartbeats of the trials in flight, and after which a silent trial is stale.
@@ -81,7 +81,8 @@ class TuneSpec:
             "variant": self.variant,
             "space": [p.__dict__ for p in self.params],
             "fixed": [str(o) for o in self.fixed],
-            "objective": [self.objective.row, self.objective.robust],
+            "objective": [self.objective.row, self.objective.robust]
+            + ([[list(w) for w in self.objective.weights]] if self.objective.row == "ratio" else []),
             "draws": [[str(o) for o in d] for d in self.objective.draws],
             "seed": self.seed,
             "pruner": self.pruner,
@@ -137,7 +138,9 @@ def open_study(spec: TuneSpec) -> Any:
             )
     except (SQLAlchemyError, ValueError, ImportError, ModuleNotFoundError) as exc:
         raise ConfigError(f"--storage: cannot open {spec.storage}: {str(exc).splitlines()[0]}") from None
-    sampler = optuna.samplers.TPESampler(seed=spec.seed, constant_liar=True)
+    sampler = optuna.samplers.TPESampler(
+        seed=spec.seed, constant_liar=True, n_startup_trials=TPE_STARTUP_TRIALS
+    )
     pruner: Any = (
         optuna.pruners.MedianPruner(n_startup_trials=5, n_warmup_steps=1)
         if spec.pruner == "median"
@@ -290,6 +293,11 @@ def _cluster_threads(scheduler: str) -> int:
 OnTrial = Callable[[Any, str], None]
 
 
+#: Trials TPE draws at random before it models anything (Optuna's default): a
+#: budget of at most this many is a random search.
+TPE_STARTUP_TRIALS = 10
+
+
 def run_study(
     spec: TuneSpec,
     *,
@@ -318,6 +326,11 @@ def run_study(
         # One pool for the whole study (its workers forked once), as large as a batch can be.
         local = LocalPool(jobs, spec.trials) if jobs > 1 and not scheduler else None
         with StopFlag() as stop, _Heartbeat(study._storage) as beat, local or contextlib.nullcontext():  # noqa: SLF001
+            if spec.objective.row == "ratio" and spec.objective.reference is None:
+                spec.objective, outcome.lost = _with_reference(spec, local, scheduler, stop)
+                if stop.requested or outcome.lost is not None:
+                    outcome.stopped_by = stop.signum
+                    return outcome
             per = max(1, batch or 1)
             tuner = _Tuner(spec, study, jobs, scheduler, stop, beat, outcome, on_trial, local, per)
             while counted(study) < spec.trials and not stop.requested and outcome.lost is None:
@@ -326,6 +339,36 @@ def run_study(
     finally:
         outcome.wall_s = time.monotonic() - started
     return outcome
+
+
+def _with_reference(
+    spec: TuneSpec, pool: LocalPool | None, scheduler: str | None, stop: StopFlag
+) -> tuple[Objective, str | None]:
+    """The ratio objective with its reference: the config's own gains on every draw
+    (``tune/objective.py``), and why the cluster was lost (None); ConfigError when one
+    of those runs does not complete."""
+    obj = spec.objective
+    tasks = [
+        dataclasses.replace(t, point=d)
+        for d, t in enumerate(
+            obj.tasks(str(spec.base), spec.variant, spec.fixed, [], f"tune-{spec.study_name}-ref")
+        )
+    ]
+    done, lost = _execute(tasks, pool, scheduler, stop)
+    if stop.requested or lost is not None:  # no result: the study is left as it was
+        return obj, lost
+    got = {r["point"]: r for r in done}
+    ref = []
+    for d in range(len(tasks)):
+        row = got.get(d)
+        if row is None or row.get("status") != "completed" or not row.get("mae"):
+            why = "not run" if row is None else f"{row.get('status')}: {row.get('reason', '')}"
+            raise ConfigError(
+                f"--objective ratio: {spec.variant} with the config's own gains did not complete "
+                f"draw {d} ({why}); the ratio needs them, use --objective mean"
+            )
+        ref.append(quantities(row))
+    return dataclasses.replace(obj, reference=tuple(ref)), None
 
 
 @dataclass
@@ -416,7 +459,8 @@ class _Tuner:
             trial.set_user_attr("mae", rows[0]["mae"])  # draw 0 (the plain objective: the run)
         trial.set_user_attr("wall_s", sum(float(r.get("wall_s") or 0.0) for r in rows))
         if len(rows) > 1:
-            trial.set_user_attr("scores", [objective.score_row(r["mae"]) for r in rows if r.get("mae")])
+            scores = [objective.score_run(r, d) for d, r in enumerate(rows) if r.get("mae")]
+            trial.set_user_attr("scores", scores)
         if value is not None and not math.isfinite(value):
             state, value = type(state).FAIL, None
         if value is None:
@@ -432,5 +476,5 @@ class _Tuner:
 
 def score_mean(rows: Sequence[dict[str, Any]], objective: Objective) -> float:
     """The running value the pruner sees: the mean of the draws' scores so far."""
-    vals = [objective.score_row(r["mae"]) for r in rows]
+    vals = [objective.score_run(r, d) for d, r in enumerate(rows)]
     return float(sum(vals) / len(vals))
