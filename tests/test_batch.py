@@ -128,7 +128,7 @@ def test_compare_of_a_mujoco_config_runs_one_batch_with_the_per_run_logs(tmp_pat
         }
 
 
-def _mujoco_sweep(tmp_path, samples: int = 3) -> "object":
+def _mujoco_sweep(tmp_path, samples: int = 3, extra: str = "") -> "object":
     from ffotsmc_cli.sweep import load_sweep
 
     p = tmp_path / "sw.toml"
@@ -140,6 +140,7 @@ base = "{CONFIG.as_posix()}"
 variants = ["SMCSPO", "FFOTSMCSPO", "PID"]
 samples = {samples}
 seed = 11
+{extra}
 
 [set]
 "run.duration_s" = 0.2
@@ -310,3 +311,16 @@ def test_a_mujoco_sweep_on_dask_runs_batches_with_the_rows_of_single_runs(tmp_pa
     assert _rows(tmp_path / "dask.sqlite") == _rows(tmp_path / "single.sqlite")
     ends = sorted(read_log(p).end["batch"] for p in (tmp_path / "logs").glob("*.mcap"))
     assert ends == ["2 simulations on 1 thread (mujoco.batch)"] * 2 + ["4 simulations on 1 thread (mujoco.batch)"] * 4
+
+
+def test_a_batched_sweep_with_metrics_stores_those_of_single_runs(tmp_path):
+    """Metrics beside the MAE come from each run's log: a batch logs the ticks of the
+    runs that need them, and the stored values are those of the per-run path."""
+    from ffotsmc_cli.sweep import run_sweep
+
+    sweep = _mujoco_sweep(tmp_path, samples=2, extra='metrics = ["chattering", "effort"]')
+    run_sweep(sweep, tmp_path / "single.sqlite", jobs=1, progress=False, batch=1)
+    run_sweep(sweep, tmp_path / "batch.sqlite", jobs=1, progress=False, batch=6)
+    single = _rows(tmp_path / "single.sqlite")
+    assert single and all(r["metrics"] for r in single)
+    assert _rows(tmp_path / "batch.sqlite") == single
