@@ -505,7 +505,11 @@ class SimulatedArm(Plant):
         :meth:`measure` or what they call must change this too, or return None."""
         if self._ext is not None:
             return None
-        sensors = SensorState(
+        return CompiledArm(self.sensor_state(), DriveState(self._hi, self._tau_joint), self._advance)
+
+    def sensor_state(self) -> SensorState:
+        """The sensors as kernel state (:func:`sense`), views of the arm's own buffers."""
+        return SensorState(
             self._pos,
             self._Q,
             self._V,
@@ -517,7 +521,6 @@ class SimulatedArm(Plant):
             self.delay_samples,
             self._ee_delay,
         )
-        return CompiledArm(sensors, DriveState(self._hi, self._tau_joint), self._advance)
 
     @abc.abstractmethod
     def _advance(self, tau_joint: NDArray[np.float64]) -> tuple[Any, Any]:
@@ -539,10 +542,30 @@ class SimulatedArm(Plant):
     def apply(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
         """Limit ``tau``, advance one period with it held, sample the sensors; return
         the torque applied (valid until the next call)."""
-        applied = self._actuate(tau)
+        applied = self.actuate(tau)
         q, ee = self._advance(self._tau_joint)
-        self._sample(q, ee)
+        self.sampled(q, ee)
         return applied
+
+    # The two halves of apply() around the engine's period, for a loop that steps
+    # the engines of many arms at once (``run/batch.py``): ``actuate``, then the
+    # engine holds ``joint_torque`` over one period, then ``sampled`` with the state
+    # it reached.
+
+    def actuate(self, tau: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The first half of :meth:`apply`: the drive (the torque applied is returned,
+        the torque on the joints is in :attr:`joint_torque`)."""
+        return self._actuate(tau)
+
+    def sampled(self, q: Sequence[float] | NDArray[np.float64], ee: ArrayLike) -> None:
+        """The second half of :meth:`apply`: the sensors at the end of the period, given
+        the true joint positions and end effector the engine reached."""
+        self._sample(q, ee)
+
+    @property
+    def joint_torque(self) -> NDArray[np.float64]:
+        """The torque on the joints the engine holds over the next period (N m)."""
+        return self._tau_joint
 
     def joint_limits(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """URDF position limits (rad), each length n (inf where the URDF has none)."""

@@ -158,8 +158,10 @@ def run_sweep(
     resume: bool = False,
     force: bool = False,
     progress: bool | None = None,
+    batch: int | None = None,
 ) -> SweepOutcome:
-    """Run every (point, variant) of ``sweep`` not yet in ``out``; see the module docstrings."""
+    """Run every (point, variant) of ``sweep`` not yet in ``out``; see the module docstrings.
+    ``batch``: runs per batch on a MuJoCo base config (``sweep.runner.batch_units``)."""
     _check_outputs(Path(out), keep_logs, resume, force)  # before the points are validated
     # a few lines on a long grid's validation, unless --quiet (progress=False)
     plant_type = check_sweep(sweep, _validation_note(sweep) if progress is not False else None)
@@ -227,9 +229,9 @@ def run_sweep(
     try:
         with StopFlag() as stop:
             if scheduler:
-                outcome.lost = run_dask(tasks, scheduler, on_row, stop)
+                outcome.lost = run_dask(tasks, scheduler, on_row, stop, batch)
             else:
-                run_local(tasks, max(1, jobs or os.cpu_count() or 1), on_row, stop)
+                run_local(tasks, max(1, jobs or os.cpu_count() or 1), on_row, stop, batch)
             outcome.stopped_by = stop.signum
     finally:
         bar.close()
