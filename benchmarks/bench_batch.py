@@ -91,8 +91,9 @@ high = 1.5
 
 
 @kernel
-def _pd(qpos: np.ndarray, qvel: np.ndarray, target: np.ndarray, kp: np.ndarray, kd: np.ndarray,
-        out: np.ndarray) -> None:
+def _pd(
+    qpos: np.ndarray, qvel: np.ndarray, target: np.ndarray, kp: np.ndarray, kd: np.ndarray, out: np.ndarray
+) -> None:
     """tau = kp (q_d - q) - kd qd per simulation and joint: the trivial law of the bare loop."""
     for i in range(out.shape[0]):
         for j in range(out.shape[1]):

@@ -108,7 +108,7 @@ def test_a_run_that_cannot_start_is_its_own_failure(tmp_path):
 
 
 def test_compare_of_a_mujoco_config_runs_one_batch_with_the_per_run_logs(tmp_path):
-    """``compare`` of a MuJoCo config runs its variants in one batch in this process;
+    """``compare --batch`` of a MuJoCo config runs its variants in one batch in this process;
     each variant's log holds what the per-run path writes (the metadata too, but for
     the time, process and machine of the run), and the results are the same."""
     from ffotsmc_cli.run.compare import run_variants
@@ -116,7 +116,7 @@ def test_compare_of_a_mujoco_config_runs_one_batch_with_the_per_run_logs(tmp_pat
     exp, text, _ = _point("FFOTSMCSPO", [])
     names = ["SMCSPO", "FFOTSMCSPO", "PID"]
     per_run = run_variants(exp, text, names, log_dir=tmp_path / "a", jobs=1, progress=False, batch=False)
-    batched = run_variants(exp, text, names, log_dir=tmp_path / "b", progress=False)
+    batched = run_variants(exp, text, names, log_dir=tmp_path / "b", progress=False, batch=True)
     assert [r.variant for r in batched.results] == names
     timing = {"started_utc", "pid", "provenance"}
     for a, b in zip(per_run.results, batched.results, strict=True):
@@ -128,7 +128,7 @@ def test_compare_of_a_mujoco_config_runs_one_batch_with_the_per_run_logs(tmp_pat
         }
 
 
-def _mujoco_sweep(tmp_path, samples: int = 3, extra: str = "") -> "object":
+def _mujoco_sweep(tmp_path, samples: int = 3, extra: str = "") -> object:
     from ffotsmc_cli.sweep import load_sweep
 
     p = tmp_path / "sw.toml"
@@ -189,7 +189,9 @@ def test_a_mujoco_sweep_in_batches_writes_the_rows_of_single_runs(tmp_path):
     run_sweep(sweep, tmp_path / "single.sqlite", jobs=2, progress=False, batch=1)
     run_sweep(sweep, tmp_path / "auto.sqlite", jobs=2, progress=False, keep_logs=tmp_path / "logs")
     ends = [read_log(p).end["batch"] for p in sorted((tmp_path / "logs").glob("*.mcap"))]
-    assert len(ends) == 9 and all(e.startswith(("5 simulations on 1 thread ", "4 simulations on 1 thread ")) for e in ends)
+    assert len(ends) == 9 and all(
+        e.startswith(("5 simulations on 1 thread ", "4 simulations on 1 thread ")) for e in ends
+    )
     run_sweep(sweep, tmp_path / "four.sqlite", jobs=1, progress=False, batch=4)
     single = _rows(tmp_path / "single.sqlite")
     assert len(single) == 9 and all(r["status"] == "completed" for r in single)
@@ -213,8 +215,12 @@ def test_a_mujoco_tuning_runs_its_trials_in_a_batch_with_the_numbers_of_single_r
     trials = out.study.trials
     assert len(trials) == 4 and all(t.value is not None for t in trials)
     for t in trials:
-        exp, text = load_experiment(CONFIG, parse_overrides(["run.duration_s=0.2", *t.user_attrs["overrides"]]))
-        single = run_experiment(exp, text, variant="FOSMCSPO", log_path=tmp_path / f"t{t.number}.mcap", progress=False)
+        exp, text = load_experiment(
+            CONFIG, parse_overrides(["run.duration_s=0.2", *t.user_attrs["overrides"]])
+        )
+        single = run_experiment(
+            exp, text, variant="FOSMCSPO", log_path=tmp_path / f"t{t.number}.mcap", progress=False
+        )
         assert t.user_attrs["mae"] == single.mae
 
 
@@ -258,7 +264,9 @@ def test_no_batch_outlives_its_runs(tmp_path):
         held = []
         for o in gc.get_objects():
             try:
-                if isinstance(o, dict) and any(type(v) is np.ndarray and of_batch(v) for v in list(o.values())):
+                if isinstance(o, dict) and any(
+                    type(v) is np.ndarray and of_batch(v) for v in list(o.values())
+                ):
                     held.append(o)
             except ReferenceError:  # a dead weak proxy among some other module's values
                 continue
@@ -274,7 +282,8 @@ def test_a_signal_ends_every_run_of_a_batched_compare_with_its_log_closed(tmp_pa
     which signal it was."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "ffotsmc_cli.cli", "compare", str(CONFIG), "--variants", "SMCSPO,PID",
-         "--set", "run.duration_s=600", "--log-dir", str(tmp_path / "logs"), "-q", "--format", "json"],
+         "--set", "run.duration_s=600", "--batch", "--log-dir", str(tmp_path / "logs"), "-q",
+         "--format", "json"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
@@ -306,11 +315,14 @@ def test_a_mujoco_sweep_on_dask_runs_batches_with_the_rows_of_single_runs(tmp_pa
     with LocalCluster(
         n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
     ) as cluster:
-        run_sweep(sweep, tmp_path / "dask.sqlite", scheduler=cluster.scheduler_address, progress=False, batch=4,
-                  keep_logs=tmp_path / "logs")  # fmt: skip
+        run_sweep(sweep, tmp_path / "dask.sqlite", scheduler=cluster.scheduler_address, progress=False,
+                  batch=4, keep_logs=tmp_path / "logs")  # fmt: skip
     assert _rows(tmp_path / "dask.sqlite") == _rows(tmp_path / "single.sqlite")
     ends = sorted(read_log(p).end["batch"] for p in (tmp_path / "logs").glob("*.mcap"))
-    assert ends == ["2 simulations on 1 thread (mujoco.batch)"] * 2 + ["4 simulations on 1 thread (mujoco.batch)"] * 4
+    assert (
+        ends
+        == ["2 simulations on 1 thread (mujoco.batch)"] * 2 + ["4 simulations on 1 thread (mujoco.batch)"] * 4
+    )
 
 
 def test_a_batched_sweep_with_metrics_stores_those_of_single_runs(tmp_path):

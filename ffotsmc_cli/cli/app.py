@@ -247,6 +247,13 @@ def compare(
     grpc_port: int = _view.LIVE_GRPC_PORT,
     web_port: int = _view.LIVE_WEB_PORT,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress on stderr."),
+    batch: bool = typer.Option(
+        False,
+        "--batch/--no-batch",
+        help="MuJoCo configs: run the variants as one mujoco.batch in this process (the same logs "
+        "and numbers; slower than the default worker processes for one comparison, see the README's "
+        "benchmarks).",
+    ),
     metrics: str = typer.Option(
         "mae",
         "--metrics",
@@ -346,6 +353,7 @@ def compare(
                     jobs=jobs,
                     config_label=str(path),
                     progress=show,
+                    batch=batch,
                 )
             else:
                 from ffotsmc_cli.tune.compare import run_configs

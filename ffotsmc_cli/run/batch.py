@@ -407,7 +407,9 @@ class _Sim:
         if self._pert is None:  # nothing to add: the tick is _arm_tick's, step for step
             n = self.n
             self._pert = plain(
-                PerturbationState(np.zeros((0, 2, n)), np.zeros(n), np.zeros(n), False, np.zeros((0, n)), False, np.zeros(n))
+                PerturbationState(
+                    np.zeros((0, 2, n)), np.zeros(n), np.zeros(n), False, np.zeros((0, n)), False, np.zeros(n)
+                )
             )
 
     def kernel_item(self, i: int) -> tuple[Any, ...]:
@@ -494,7 +496,9 @@ class _Sim:
             s.finish(status, reason, extra={"mae": mae, "wall_s": f"{self.wall_s:.6f}", "batch": self.note})
         finally:
             plant.close()
-        peak = peak_deg_mm(self.errors[:done], list(plant.revolute), None if ee_err is None else ee_err[:done])
+        peak = peak_deg_mm(
+            self.errors[:done], list(plant.revolute), None if ee_err is None else ee_err[:done]
+        )
         return s.result(status, reason, done, self.wall_s, mae, peak=peak)
 
 

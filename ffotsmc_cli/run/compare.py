@@ -177,7 +177,7 @@ def run_variants(
     config_label: str = "",
     progress: bool | None = None,
     view: Any = None,
-    batch: bool = True,
+    batch: bool = False,
 ) -> Comparison:
     """Run the same experiment once per variant (everything else identical).
 
@@ -187,7 +187,9 @@ def run_variants(
     None = when stderr is a terminal. ``view``: a live view (``viewer.live.LiveViewSpec``),
     one recording per run. ``batch``: a MuJoCo config's runs go in one batch in this
     process (``run/batch.py``; the same logs and numbers; ``jobs``: its threads), the
-    others as above.
+    others as above. Not the default: for the few runs of one comparison the worker
+    processes finish sooner (``benchmarks/bench_batch.py``, README); batches pay
+    where there are many runs (sweeps, tuning).
     """
     from ffotsmc_cli.run.batch import batch_refusal
 

@@ -186,7 +186,10 @@ def run_unit(unit: Unit) -> list[dict[str, Any]]:
     try:
         return _run_task_batch(unit)
     except KeyboardInterrupt:
-        return [{"point": t.point, "variant": t.variant, "seed": t.seed, "status": "interrupted"} for t in unit.tasks]
+        return [
+            {"point": t.point, "variant": t.variant, "seed": t.seed, "status": "interrupted"}
+            for t in unit.tasks
+        ]
 
 
 def _run_task_batch(unit: TaskBatch) -> list[dict[str, Any]]:
