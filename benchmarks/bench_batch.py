@@ -18,8 +18,9 @@ simulation-tick = wall / (N x ticks):
 * ``sweep``: ``run_sweep`` of the same points on the local pool with 2 workers,
   in batches (one per worker) and per run (``--batch 1``), start to end.
 
-Then, unless ``--no-cli``, ``ffotsmc compare --variants all`` of the config against
-one ``ffotsmc run`` of it, each a new process, start to exit, logs written.
+Then, unless ``--no-cli``, ``ffotsmc compare --variants all`` of the config (the
+default worker processes, and ``--batch -j 2``) against one ``ffotsmc run`` of it,
+each a new process, start to exit, logs written.
 Prints a markdown table. Not a test: numbers depend on the machine and its load.
 """
 
@@ -198,7 +199,26 @@ def main() -> None:
             logs = tmp / "logs"
             run = cli_wall(["run", str(CONFIG), "-q", "--log", str(tmp / "run.mcap")], ROOT)
             cmp = cli_wall(["compare", str(CONFIG), "--variants", "all", "-q", "--log-dir", str(logs)], ROOT)
-            cli_rows = [("`ffotsmc run` (1 run)", run), ("`ffotsmc compare --variants all` (5 runs)", cmp)]
+            bat = cli_wall(
+                [
+                    "compare",
+                    str(CONFIG),
+                    "--variants",
+                    "all",
+                    "--batch",
+                    "-j",
+                    "2",
+                    "-q",
+                    "--log-dir",
+                    str(logs),
+                ],
+                ROOT,
+            )
+            cli_rows = [
+                ("`ffotsmc run` (1 run)", run),
+                ("`ffotsmc compare --variants all` (5 runs, 2 worker processes: the default)", cmp),
+                ("`ffotsmc compare --variants all --batch -j 2` (5 runs, one batch, 2 threads)", bat),
+            ]
     print(f"N = {nsim} simulations of {a.duration:g} s ({ticks} ticks), CPUs: {os.cpu_count()}\n")
     print("| what | wall s | us per simulation-tick | aggregate real-time factor |")
     print("|---|---|---|---|")
@@ -209,7 +229,8 @@ def main() -> None:
         print("|---|---|")
         for what, wall in cli_rows:
             print(f"| {what} | {wall:.2f} |")
-        print(f"\ncompare / run: {cli_rows[1][1] / cli_rows[0][1]:.2f}x")
+        ratios = [w / cli_rows[0][1] for _, w in cli_rows[1:]]
+        print(f"\ncompare / run: {ratios[0]:.2f}x, with --batch {ratios[1]:.2f}x")
 
 
 if __name__ == "__main__":
