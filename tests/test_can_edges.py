@@ -4,7 +4,7 @@ stop says after bus-off.
 
 A third node on the run's virtual channel (:class:`Intruder`, as a misaddressed or
 hostile node on a real bus) watches joint 3's feedback (0x183) and sends its own
-frame after each one it sees, from ``FROM_S`` on. Each stop must come within 3
+frame after each one it sees, from ``FROM_S`` after the arm's first command on. Each stop must come within 3
 periods of the first intruding frame: counted in ticks logged after it.
 """
 
@@ -40,12 +40,16 @@ class Intruder(threading.Thread):
         self.sent = 0
 
     def run(self) -> None:
-        t0 = time.monotonic()
+        # From the arm's first command frame (0x2NN) on: before it the run is still being
+        # set up (a cold start compiles kernels), and a frame then is a fault at start-up.
+        t0: float | None = None
         while not self.stop_flag.is_set():
             msg = self.bus.recv(0.05)
-            if msg is None or msg.arbitration_id != 0x183 or msg.is_extended_id:
+            if msg is None or msg.is_extended_id:
                 continue
-            if time.monotonic() - t0 < FROM_S:
+            if t0 is None and 0x200 <= msg.arbitration_id < 0x300:
+                t0 = time.monotonic()
+            if msg.arbitration_id != 0x183 or t0 is None or time.monotonic() - t0 < FROM_S:
                 continue
             if self.first_ns is None:
                 self.first_ns = time.time_ns()

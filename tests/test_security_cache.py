@@ -37,8 +37,17 @@ def _env(tmp: Path, **changes: str | None) -> dict[str, str]:
     return env
 
 
+#: The line while kernels compile (a cold cache), which these runs may print besides.
+COMPILING = "note: compiling the loop's kernels"
+
+
 def _notes(stderr: str) -> list[str]:
     return [ln for ln in stderr.splitlines() if ln.startswith(NOTE)]
+
+
+def _other_lines(stderr: str) -> list[str]:
+    """stderr's lines that are neither the cache note nor the compile note."""
+    return [ln for ln in stderr.splitlines() if ln.strip() and not ln.startswith((NOTE, COMPILING))]
 
 
 def test_importing_the_package_sets_no_cache_folder() -> None:
@@ -153,5 +162,5 @@ def test_without_a_home_a_plot_costs_no_further_line(shared_tmp: Path, tmp_path:
     args = ["compare", "siso/paper-fig3", "--set", "run.duration_s=0.2", "--variants", "SMCSPO,TSMCSPO"]
     r = _ffotsmc([*args, "--log-dir", str(tmp_path / "logs"), "--plot", str(png), "-q"], env)
     assert r.returncode == 0, r.stderr
-    assert [ln for ln in r.stderr.splitlines() if ln.strip()] == _notes(r.stderr), r.stderr
+    assert _other_lines(r.stderr) == [] and len(_notes(r.stderr)) == 1, r.stderr
     assert png.read_bytes()[:4] == b"\x89PNG"
