@@ -23,7 +23,10 @@ from test_can_config import can_config
 
 def _run(tmp_path: Path, extra_plant: str = "") -> tuple[Path, list[can.Message]]:
     """A short run against the emulator beside it, with an analyser on the channel."""
+    # What these tests check is the frames, not the tracking: a stall of this process on
+    # a shared machine must not end the run at the tracking bound before its frames exist.
     text = can_config(duration_s=0.4, emulate="in_process = false", extra_plant=extra_plant)
+    text += "\n[limits]\ntracking_error_max = 3.0\n"
     exp, text = load_experiment(write_config(tmp_path, text))
     analyser = can.Bus(interface="virtual", channel=exp.plant.channel, receive_own_messages=False)
     em = Emulator.from_config(exp.plant, exp.run.sample_time_s).start()
