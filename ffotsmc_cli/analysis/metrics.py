@@ -372,16 +372,36 @@ def run_rows(
     does not apply, inf where the run ended before the error settled.
     """
     d = log.data
-    h = log.sample_time_s
-    e, tau = d["e"], d["tau"]
     with np.errstate(all="ignore"):  # inf - inf in a diverged log
         ee_err = d["ee"] - d["ee_d"] if log.has_ee else None
+    return rows_of(
+        d["e"], d["tau"], d["x_d"], ee_err, d["ee_d"] if log.has_ee else None, log.sample_time_s,
+        log.revolute, metrics, band, cutoff_hz,
+    )  # fmt: skip
+
+
+def rows_of(
+    e: NDArray[np.float64],
+    tau: NDArray[np.float64],
+    x_d: NDArray[np.float64],
+    ee_err: NDArray[np.float64] | None,
+    ee_d: NDArray[np.float64] | None,
+    h: float,
+    revolute: Sequence[bool],
+    metrics: Sequence[str],
+    band: float = DEFAULT_BAND,
+    cutoff_hz: float = DEFAULT_HF_CUTOFF_HZ,
+) -> dict[str, dict[str, float | None]]:
+    """:func:`run_rows` of a run's arrays (N ticks each): ``e`` and ``tau`` (N, n), the
+    reference ``x_d`` (N, n), and where there is an end effector its error
+    ``ee - ee_d`` and ``ee_d`` (N, 3); a batch computes them from what its tick kernel
+    recorded, without a log (``run/batch.py``)."""
     joints = [f"joint{j + 1}" for j in range(e.shape[1])]
     out: dict[str, dict[str, float | None]] = {}
     with np.errstate(all="ignore"):
         for m in metrics:
             if m == "peak":
-                out[m] = dict(peak_deg_mm(e, log.revolute, ee_err))
+                out[m] = dict(peak_deg_mm(e, list(revolute), ee_err))
             elif m == "chattering":
                 out[m] = dict(zip(joints, map(_none_if_nan, chattering_index(tau, h)), strict=True))
             elif m == "chattering_hf":
@@ -391,9 +411,9 @@ def run_rows(
                 out[m] = dict(zip(joints, map(_none_if_nan, effort_rms(tau)), strict=True))
     want = [m for m in ("settling", "rise") if m in metrics]
     if want:
-        settle, rise = transient_times(e, h, d["x_d"], band)
+        settle, rise = transient_times(e, h, x_d, band)
         if ee_err is not None:
-            s_ee, r_ee = transient_times(ee_err, h, d["ee_d"], band)
+            s_ee, r_ee = transient_times(ee_err, h, ee_d, band)
             settle, rise = settle + s_ee, rise + r_ee
         rows = joints + (list(CARTESIAN_ROWS) if ee_err is not None else [])
         for m, vals in (("settling", settle), ("rise", rise)):

@@ -41,7 +41,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ffotsmc_cli.control.base import Controller, per_joint, plain, register_kernels
-from ffotsmc_cli.control.fractional import PAPER_MEMORY, GLDerivative, GLState, gl_make_room, gl_term
+from ffotsmc_cli.control.fractional import (
+    PAPER_MEMORY,
+    GLDerivative,
+    GLState,
+    gl_make_room,
+    gl_past_all,
+    gl_term_past,
+)
 from ffotsmc_cli.control.observer import (
     SlidingPerturbationObserver,
     SPOGains,
@@ -215,6 +222,8 @@ def smc_step(
     else:
         spo_start(x, xdot, np.zeros(n), spo.par, z)
     p = gl_make_room(gl)
+    past = np.empty(3 * n)
+    gl_past_all(gl, p, past)  # the three operators' past parts, eq. (35), every channel
     start = not started
     limited = st.flags[1] != 0
     for j in range(n):
@@ -222,13 +231,13 @@ def smc_step(
         a = abs(e) ** par[_R1, j]  # g = lambda1 sig(e)^r1
         g = (a if e >= 0.0 else -a) * par[_LAMBDA1, j]
         # GL sums, eq. (35), on channels j, n + j, 2n + j of the one operator
-        d_alpha = gl_term(gl, p, j, e, start)  # cD^alpha e: Caputo, GL of e - e(0)
-        d_g = gl_term(gl, p, n + j, g, start)  # (A11)-(A12): D^(2-alpha) of g - g(0)
+        d_alpha = gl_term_past(gl, p, j, e, start, past[j])  # cD^alpha e: Caputo, GL of e - e(0)
+        d_g = gl_term_past(gl, p, n + j, g, start, past[n + j])  # (A11)-(A12): D^(2-alpha) of g - g(0)
         s = d_alpha + g  # (18)
         b = abs(s) ** par[_R2, j]  # reach = -k1 s - k2 sig(s)^r2
         reach = (b if s >= 0.0 else -b) * par[_NEG_K2, j] + par[_NEG_K1, j] * s
         # (27): D^(2-beta-alpha)(reach) - D^(2-alpha)(g) - psi^ + xdd_d - k3 sgn(s)
-        u = gl_term(gl, p, 2 * n + j, reach, start)
+        u = gl_term_past(gl, p, 2 * n + j, reach, start, past[2 * n + j])
         sgn = 1.0 if s > 0.0 else (-1.0 if s < 0.0 else s)  # sgn(0) = 0, NaN stays NaN
         u = (u - d_g - z[2, j] + xddot_d[j] - par[_K3, j] * sgn) * par[_INV_ETA, j]
         cx = par[_CO, j] * xdot[j]

@@ -55,9 +55,12 @@ def gl_weights(order: float, count: int) -> NDArray[np.float64]:
 class GLState(NamedTuple):
     """The state of a streaming GL operator (:class:`GLDerivative`), as compiled code takes it.
 
-    ``w_past``: per channel the pre-scaled past weights h^-q w_{m-1} ... h^-q w_1
-    (oldest sample first); ``scale``: h^-q (the weight of the newest sample);
-    ``buf``: the samples, the last ``m - 1`` contiguous before column ``pos[0]``;
+    Time runs down the rows and the channels across them, so that one instant of
+    every channel is one contiguous row (:func:`gl_past_all` reads it as such).
+    ``w_past``: row i holds every channel's pre-scaled past weight h^-q w_{m-1-i}
+    (oldest sample first, shape (m - 1, channels)); ``scale``: h^-q (the weight of
+    the newest sample); ``buf``: the samples, one row per instant, the last
+    ``m - 1`` contiguous before row ``pos[0]``;
     ``caputo``: 1 on a channel that takes the GL derivative of f - f(0) (section 3.4),
     whose f(0) is kept in ``f0``."""
 
@@ -71,12 +74,12 @@ class GLState(NamedTuple):
 
 @kernel
 def gl_make_room(gl: GLState) -> int:
-    """The column this step's samples go to. When the buffer is full, its last
+    """The row this step's samples go to. When the buffer is full, its last
     m - 1 samples move back to its start first (once every few hundred steps)."""
-    buf, past_len = gl.buf, gl.w_past.shape[1]
+    buf, past_len = gl.buf, gl.w_past.shape[0]
     p = gl.pos[0]
-    if p == buf.shape[1]:
-        buf[:, :past_len] = buf[:, p - past_len : p]
+    if p == buf.shape[0]:
+        buf[:past_len] = buf[p - past_len : p]
         p = past_len
         gl.pos[0] = p
     return p
@@ -85,32 +88,63 @@ def gl_make_room(gl: GLState) -> int:
 @kernel
 def gl_past(gl: GLState, p: int, c: int) -> float:
     """sum_{k>=1} h^-q w_k f(t_n - k h) of channel ``c``: the pre-scaled past weights
-    (oldest first) against the samples just before column ``p``."""
+    (oldest first) against the samples just before row ``p``."""
     w_past, buf = gl.w_past, gl.buf
-    m1 = w_past.shape[1]
+    m1 = w_past.shape[0]
     base = p - m1
     acc = 0.0
     for i in range(m1):
-        acc += w_past[c, i] * buf[c, base + i]
+        acc += w_past[i, c] * buf[base + i, c]
     return acc
+
+
+@kernel
+def gl_past_all(gl: GLState, p: int, out: NDArray[np.float64]) -> None:
+    """:func:`gl_past` of every channel into ``out``, each channel's sum in the same
+    order (oldest sample first, from 0.0), so each is :func:`gl_past`'s to the bit.
+    The loop runs over the terms and, inside, over the channels: the channels' sums
+    are independent, so the CPU works on all of them at once instead of waiting on
+    one sum's additions in turn (a sum's adds depend on each other; IEEE order is
+    kept, nothing is reassociated), and the inner loop runs along a row of ``buf``
+    and of ``w_past``. ``benchmarks/bench_controller.py`` measures the step."""
+    w_past, buf = gl.w_past, gl.buf
+    m1, nc = w_past.shape[0], w_past.shape[1]
+    base = p - m1
+    for c in range(nc):
+        out[c] = 0.0
+    for i in range(m1):
+        w, f = w_past[i], buf[base + i]
+        for c in range(nc):
+            out[c] += w[c] * f[c]
+
+
+@kernel
+def gl_term_past(gl: GLState, p: int, c: int, f: float, start: bool, past: float) -> float:
+    """:func:`gl_term` with the past part of channel ``c`` given (:func:`gl_past_all`)."""
+    if gl.caputo[c] != 0:
+        if start:
+            gl.f0[c] = f
+        f = f - gl.f0[c]
+    gl.buf[p, c] = f
+    return gl.scale[c] * f + past
 
 
 @kernel
 def gl_term(gl: GLState, p: int, c: int, f: float, start: bool) -> float:
     """D^q f on channel ``c`` now, eq. (35): h^-q f(t_n) + the past part, with the
-    newest sample stored at column ``p`` (Caputo-shifted on a Caputo channel; at the
+    newest sample stored at row ``p`` (Caputo-shifted on a Caputo channel; at the
     first step, ``start``, f(0) is taken as the origin)."""
     if gl.caputo[c] != 0:
         if start:
             gl.f0[c] = f
         f = f - gl.f0[c]
-    gl.buf[c, p] = f
+    gl.buf[p, c] = f
     return gl.scale[c] * f + gl_past(gl, p, c)
 
 
 @kernel
 def _gl_step(gl: GLState, f: NDArray[np.float64], start: bool, out: NDArray[np.float64]) -> None:
-    if f.shape[0] != gl.buf.shape[0]:
+    if f.shape[0] != gl.buf.shape[1]:
         raise ValueError("GL step: one sample per channel")
     p = gl_make_room(gl)
     for c in range(f.shape[0]):
@@ -124,10 +158,11 @@ class GLDerivative:
     Each channel ``j`` has its own order ``q_j >= 0``. One call to :meth:`step`
     pushes the newest sample of every channel and returns ``D^q f`` at that instant,
     scaled by ``h**-q``. The cost is O(memory) per step and the state never grows:
-    the last ``memory - 1`` samples sit contiguously at the end of a fixed buffer
-    (when the buffer is full they are moved back to its start, once every few
-    hundred steps), so the sum is one dot product over a contiguous slice per
-    channel (compiled: :func:`gl_past`).
+    the last ``memory - 1`` samples sit contiguously at the end of a fixed buffer,
+    one row per instant (when the buffer is full they are moved back to its
+    start, once every few hundred steps), so each channel's sum is one dot product
+    over the same rows (compiled: :func:`gl_past`, or :func:`gl_past_all` for
+    every channel at once, as the controller's step takes them).
 
     Samples before the first call are zero, which is the GL/Riemann–Liouville
     derivative from the initial time t0 (eq. (32) sums from t0). With
@@ -167,10 +202,11 @@ class GLDerivative:
         past_len = self.memory - 1
         self._past_len = past_len
         self.state = GLState(
-            # Past weights w_{m-1} ... w_1 (oldest sample first), pre-scaled by h^-q.
-            w_past=np.ascontiguousarray((w[:, 1:] * scale[:, None])[:, ::-1]),
+            # Past weights w_{m-1} ... w_1 (oldest sample first), pre-scaled by h^-q,
+            # one row per term.
+            w_past=np.ascontiguousarray((w[:, 1:] * scale[:, None])[:, ::-1].T),
             scale=scale,
-            buf=np.zeros((n, past_len + max(256, 4 * self.memory))),
+            buf=np.zeros((past_len + max(256, 4 * self.memory), n)),
             # [next write column]; samples before t0 are zero. An array, so that compiled
             # code moves it on.
             pos=np.array([past_len], dtype=np.int64),

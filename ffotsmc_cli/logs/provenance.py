@@ -25,6 +25,7 @@ it is recorded so that a difference can be traced if one ever does.
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 import platform
 import sys
@@ -140,6 +141,13 @@ def _numpy_config() -> dict[str, Any]:
 
 
 def _versions() -> dict[str, str]:
+    """The libraries' versions (a copy: read once per process, as a batch or a sweep
+    prepares many runs and each reading of a distribution's metadata costs milliseconds)."""
+    return dict(_installed_versions())
+
+
+@functools.lru_cache(maxsize=1)
+def _installed_versions() -> dict[str, str]:
     out = {"python": sys.version.split()[0]}
     for name in LIBRARIES:
         try:

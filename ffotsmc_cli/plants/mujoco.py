@@ -66,11 +66,12 @@ Forward kinematics of a trajectory, M(q) and the bias forces run on a second
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import math
 import os
 import sys
 import xml.etree.ElementTree as ET
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -97,6 +98,10 @@ _INTEGRATORS = {
     "implicit": mujoco.mjtIntegrator.mjINT_IMPLICIT,
     "rk4": mujoco.mjtIntegrator.mjINT_RK4,
 }
+#: The last answers of :meth:`MuJoCoArm.forward_kinematics` (digest -> (N, 3) positions).
+_FK_MEMO: OrderedDict[bytes, NDArray[np.float64]] = OrderedDict()
+_FK_MEMO_SIZE = 4
+
 #: solimp of the "hard" friction rows: impedance 0.9999 at every violation.
 _HARD_SOLIMP = (0.9999, 0.9999, 0.001, 0.5, 2.0)
 
@@ -498,12 +503,44 @@ class MuJoCoArm(SimulatedArm):
     def forward_kinematics(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
         """End-effector positions (N, 3) in m, base frame, for joint positions (N, n).
 
-        Runs on a second MjData, so the simulation is not disturbed.
+        Runs on a second MjData, so the simulation is not disturbed. The last few
+        answers are kept in this process (:data:`_FK_MEMO`), keyed by everything
+        ``mj_kinematics`` reads and by ``q`` itself: a batch or a sweep prepares many
+        runs of one arm and one reference (18,750 calls of ``mj_kinematics`` each on
+        the assembly task), and a hit is the same numbers computed once.
         """
         q = np.atleast_2d(np.asarray(q, dtype=np.float64))
         n = self.n_joints
         if q.shape[1] != n:
             raise ValueError(f"forward_kinematics: expected (N, {n}) joint positions, got {q.shape}")
+        key = self._fk_key(q)
+        hit = _FK_MEMO.get(key)
+        if hit is not None:
+            _FK_MEMO.move_to_end(key)
+            return hit.copy()
+        out = self._forward_kinematics(q)
+        _FK_MEMO[key] = out.copy()
+        while len(_FK_MEMO) > _FK_MEMO_SIZE:
+            _FK_MEMO.popitem(last=False)
+        return out
+
+    def _fk_key(self, q: NDArray[np.float64]) -> bytes:
+        """A digest of the model's kinematic tree, the end effector and ``q``."""
+        m = self.model
+        h = hashlib.sha256()
+        for a in (
+            m.body_parentid, m.body_pos, m.body_quat, m.body_jntadr, m.body_jntnum, m.jnt_type,
+            m.jnt_bodyid, m.jnt_qposadr, m.jnt_pos, m.jnt_axis, m.qpos0,
+            np.asarray(self._off, dtype=np.float64),
+            np.array([self._ee, int(self._has_offset), self.n_joints]),
+            np.ascontiguousarray(q),
+        ):  # fmt: skip
+            h.update(np.ascontiguousarray(a).tobytes())
+            h.update(b"|")
+        return h.digest()
+
+    def _forward_kinematics(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
+        n = self.n_joints
         m, d = self.model, self._fk_data()
         qpos, pos, rot = d.qpos[:n], d.xpos[self._ee], d.xmat[self._ee].reshape(3, 3)
         out = np.empty((q.shape[0], 3))

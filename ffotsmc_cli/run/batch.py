@@ -20,12 +20,12 @@ Exactly the numbers of a single run. Every simulation is a :class:`Session`
 made by ``run.setup.prepare`` (its plant, controller, reference, perturbation
 and log writer), and its ticks are the single run's (``run/lockstep.py``): the
 steps of the compiled tick ``_arm_tick`` where the controller declares a compiled
-part (:func:`_perturbed_arm_tick`, which without a perturbation is ``_arm_tick``
-step for step), else the generic loop's calls, with ``apply`` in its two halves
-(``SimulatedArm.actuate`` / ``sampled``, which ``apply`` itself is made of). Only
-the engine's period moves into the batch: the torque the drive wrote into the
-arm's ``qfrc_applied`` is copied into the simulation's state row, and the joint
-positions and end effector come back from the batch. The batch keeps one
+part (with the perturbation part a perturbed arm adds), else the generic loop's
+calls, with ``apply`` in its two halves (``SimulatedArm.actuate`` / ``sampled``,
+which ``apply`` itself is made of). Only the engine's period moves into the
+batch: the torque the drive wrote into the arm's ``qfrc_applied`` is copied into
+the simulation's state row, and the joint positions and end effector come back
+from the batch. The batch keeps one
 ``MjData`` per simulation (``persistent=True``) and each period is
 ``mj_step`` once per sub-step followed by the position and velocity stages of
 the new state: the single run's ``mj_step2``, (``mj_step1``, ``mj_step2``) per
@@ -38,7 +38,7 @@ and the tables against single runs, to the bit, for several controllers,
 perturbations, batch sizes 1 and 6 and 1 and 2 threads.
 
 A perturbed arm (``plants/perturbed.py``) without extra delay runs compiled too
-(:func:`_perturbed_arm_tick`): its noise draws and external torque are drawn at
+(``_arm_tick``'s perturbation part): its noise draws and external torque are drawn at
 set-up from the plant's own generators in the order its ``measure`` and
 ``apply`` would draw them, and the tick adds them where the wrapper does. Extra
 measurement delay keeps the generic tick.
@@ -81,13 +81,28 @@ from numba.typed import List
 
 import ffotsmc_cli.config as C
 from ffotsmc_cli.analysis.mae import mae_deg_mm, peak_deg_mm
-from ffotsmc_cli.control.base import controller_applied, controller_step, plain
+from ffotsmc_cli.control.base import plain
 from ffotsmc_cli.jit import kernel
 from ffotsmc_cli.linalg import matvec
-from ffotsmc_cli.plants.arm_model import DriveState, SensorState, drive_clip, sense
-from ffotsmc_cli.run.lockstep import CheckState, _why_diverged, compiled_tick_parts
-from ffotsmc_cli.run.safety import check_tick, run_limits
-from ffotsmc_cli.run.setup import RunResult, Session, StopFlag, prepare
+from ffotsmc_cli.plants.arm_model import DriveState, SensorState
+from ffotsmc_cli.run.lockstep import (
+    CheckState,
+    PerturbationState,
+    _arm_tick,
+    _why_diverged,
+    compiled_tick_parts,
+    no_perturbation,
+)
+from ffotsmc_cli.run.safety import run_limits
+from ffotsmc_cli.run.setup import (
+    RunResult,
+    Session,
+    StopFlag,
+    make_trajectory,
+    planned_samples,
+    prepare,
+    sample_reference,
+)
 
 #: The ``plant.type`` whose runs batch.
 BATCH_PLANT = "mujoco"
@@ -106,6 +121,11 @@ class BatchRun:
     #: Write every tick to the log (False: the log holds the run's metadata and its end
     #: only; the tables come from the tick check, not the log, so they are the same).
     log_ticks: bool = True
+    #: Metrics of ``analysis/metrics.py`` to report in ``RunResult.metrics`` for a
+    #: completed run, computed as from its log (``run_rows``): from the errors and
+    #: torques the tick kernel records, or, for a run on the generic tick, from its
+    #: log, whose ticks are then written.
+    metrics: tuple[str, ...] = ()
 
 
 def batch_refusal(exp: C.Experiment, view: Any = None) -> str | None:
@@ -140,82 +160,7 @@ def _layout(arm: Any) -> tuple[Any, ...]:
     return (arm.urdf, tuple(arm.joint_names), m.nq, m.nv, m.nbody, arm.substeps, arm.integrator)
 
 
-# --- the compiled tick of a perturbed arm ------------------------------------------------
-
-
-class PerturbationState(NamedTuple):
-    """A ``[perturbation]`` without extra delay, for :func:`_perturbed_arm_tick`: the noise
-    draws of every tick (planned, 2, n: position, velocity) and their standard
-    deviations, whether there is noise; the external torque of every period (planned, n)
-    and whether there is one; where the drive's own torque goes when there is."""
-
-    noise: np.ndarray
-    pos_std: np.ndarray
-    vel_std: np.ndarray
-    noisy: bool
-    ext: np.ndarray
-    has_ext: bool
-    applied: np.ndarray
-
-
-@kernel
-def _perturbed_arm_tick(
-    k: int,
-    q: np.ndarray,
-    ee_true: np.ndarray,
-    sensors: Any,
-    check: Any,
-    drive: Any,
-    pert: Any,
-    ref3: np.ndarray,
-    ref_ee: np.ndarray,
-    sig: np.ndarray,
-    e_row: int,
-    tau_row: int,
-    row_ee: np.ndarray,
-    row_ee_d: np.ndarray,
-    ctrl: Any,
-) -> int:
-    """``run/lockstep.py``'s ``_arm_tick`` seen through ``plants/perturbed.py``: the same
-    steps in the order the generic loop runs them on a ``PerturbedPlant`` (no extra
-    delay): the sensors, then white noise on the reading (``x += z * std``, the draws
-    of tick k), the controller, the check, the drive, and with an external torque the
-    joint torque = the drive's + tau_ext(k), the controller told of the drive's torque
-    (which the log records). Returns what ``_arm_tick`` returns."""
-    sensors, check = SensorState(*sensors), CheckState(*check)
-    drive, pert = DriveState(*drive), PerturbationState(*pert)
-    x, xdot = sig[0], sig[1]
-    n = x.shape[0]
-    sense(k, q, ee_true, sensors, x, xdot, row_ee)
-    if pert.noisy:
-        z = pert.noise[k]
-        for j in range(n):
-            x[j] = x[j] + z[0, j] * pert.pos_std[j]
-        for j in range(n):
-            xdot[j] = xdot[j] + z[1, j] * pert.vel_std[j]
-    ref = ref3[k]
-    for i in range(3):
-        for j in range(n):
-            sig[2 + i, j] = ref[i, j]
-        row_ee_d[i] = ref_ee[k, i]
-    controller_step(x, xdot, ref[0], ref[1], ref[2], ctrl)
-    tau = sig[tau_row]
-    bad = check_tick(k, x, xdot, tau, sig[e_row], check.bounds, check.errors, row_ee, ref_ee, check.ee_errors)
-    if bad:
-        return bad
-    tau_joint = drive.tau_joint
-    if pert.has_ext:
-        a = pert.applied
-        drive_clip(tau, drive.limit, a)
-        controller_applied(a, tau, ctrl)
-        for j in range(n):
-            tau[j] = a[j]
-            tau_joint[j] = a[j] + pert.ext[k, j]
-    elif drive_clip(tau, drive.limit, tau_joint):
-        controller_applied(tau_joint, tau, ctrl)
-        for j in range(n):
-            tau[j] = tau_joint[j]
-    return 0
+# --- the compiled ticks of a batch -----------------------------------------------------------
 
 
 @kernel
@@ -232,15 +177,15 @@ def _ticks(
     """Tick k of every active simulation in ``items`` (one kernel state type each,
     :meth:`_Sim.kernel_item`): the state the batch reached (joint positions, and the
     end effector as ``MuJoCoArm._advance`` computes it: body position, plus the
-    rotated offset summed in ``matvec``'s order), :func:`_perturbed_arm_tick`, and the
+    rotated offset summed in ``matvec``'s order), ``run/lockstep.py``'s ``_arm_tick``, and the
     joint torque into the batch's ``qfrc_applied``. A tick that ends its run leaves
     its code in ``bad`` and no torque; returns how many did."""
     nbad = 0
     for item in items:
-        sensors, check, drive, pert, ref3, ref_ee, sig, e_row, tau_row, row_ee, row_ee_d, ctrl = item[:12]
-        i, body, off, has_off, ee = item[12:]
+        i = item[12]
         if not active[i]:
             continue
+        body, off, has_off, ee, sig, taus = item[13], item[14], item[15], item[16], item[6], item[17]
         n = sig.shape[1]
         q = qpos[i, :n]
         pos = xpos[i, body]
@@ -251,14 +196,19 @@ def _ticks(
         else:
             for j in range(3):
                 ee[j] = pos[j]
-        b = _perturbed_arm_tick(
-            k, q, ee, sensors, check, drive, pert, ref3, ref_ee, sig, e_row, tau_row, row_ee, row_ee_d, ctrl
-        )
+        b = _arm_tick(
+            k, q, ee, item[0], item[1], item[2], item[3], item[4], item[5], sig, item[7], item[8], item[9],
+            item[10], item[11],
+        )  # fmt: skip
+        if taus.shape[0] > 0:  # the logged torque of the tick (run_rows' "tau")
+            tau = sig[item[8]]
+            for j in range(n):
+                taus[k, j] = tau[j]
         if b:
             bad[i] = b
             nbad += 1
         else:
-            tau_joint = drive[1]
+            tau_joint = item[2][1]
             for j in range(n):
                 qfrc[i, j] = tau_joint[j]
     return nbad
@@ -326,9 +276,10 @@ class _Sim:
     in the arm's ``joint_torque``); :meth:`after` takes the state the engine reached.
     ``status`` is None while it runs."""
 
-    def __init__(self, session: Session, log_ticks: bool = True) -> None:
+    def __init__(self, session: Session, log_ticks: bool = True, metrics: Sequence[str] = ()) -> None:
         self.session = session
         self.log_ticks = log_ticks
+        self.metrics = tuple(m for m in metrics if m != "mae")
         plant = session.plant
         self.arm = _arm_of(plant)
         self.n = n = plant.n_joints
@@ -350,13 +301,18 @@ class _Sim:
         self.compiled = compiled_tick_parts(session)
         if self.compiled is None:
             self.compiled = self._perturbed_parts()
+        #: The applied torque of every tick, where the kernel records it for the metrics.
+        self.taus = np.zeros((0, n))
         if self.compiled is not None:
             self._init_compiled()
+            if self.metrics and not log_ticks:
+                self.taus = np.zeros((planned, n))
         else:
+            self.log_ticks = log_ticks or bool(self.metrics)  # the metrics come from its log
             self._init_generic()
 
     def _perturbed_parts(self) -> tuple[Any, Any] | None:
-        """The compiled parts of a perturbed arm (:func:`_perturbed_arm_tick`), or None."""
+        """The compiled parts of a perturbed arm (``_arm_tick`` with a perturbation), or None."""
         s = self.session
         ctrl = s.bound
         if ctrl is None or s.row_ee is None:
@@ -404,13 +360,8 @@ class _Sim:
         names = s.writer.joint_signals
         self._e_row, self._tau_row = names.index("e"), names.index("tau")
         self._sensors, self._drive = plain(arm.sensors), plain(arm.drive)
-        if self._pert is None:  # nothing to add: the tick is _arm_tick's, step for step
-            n = self.n
-            self._pert = plain(
-                PerturbationState(
-                    np.zeros((0, 2, n)), np.zeros(n), np.zeros(n), False, np.zeros((0, n)), False, np.zeros(n)
-                )
-            )
+        if self._pert is None:  # nothing to add: the single run's tick, step for step
+            self._pert = plain(no_perturbation(self.n))
 
     def kernel_item(self, i: int) -> tuple[Any, ...]:
         """This simulation (row ``i`` of the batch) for :func:`_ticks`."""
@@ -418,7 +369,7 @@ class _Sim:
         return (
             self._sensors, self._check, self._drive, self._pert, s.ref3, self._ee_ref, s.row_signals,
             self._e_row, self._tau_row, s.row_ee, s.row_ee_d, self._ctrl, i, self._ee_body,
-            np.asarray(self._off, dtype=np.float64), self._has_offset, self._ee_buf,
+            np.asarray(self._off, dtype=np.float64), self._has_offset, self._ee_buf, self.taus,
         )  # fmt: skip
 
     def logged(self, k: int, compute: float) -> None:
@@ -499,7 +450,27 @@ class _Sim:
         peak = peak_deg_mm(
             self.errors[:done], list(plant.revolute), None if ee_err is None else ee_err[:done]
         )
-        return s.result(status, reason, done, self.wall_s, mae, peak=peak)
+        res = s.result(status, reason, done, self.wall_s, mae, peak=peak)
+        if self.metrics and status == "completed":
+            res.metrics = self._metrics(done)
+        return res
+
+    def _metrics(self, done: int) -> dict[str, dict[str, float | None]]:
+        """The metrics of the completed run: ``analysis.metrics.run_rows`` of its log, or
+        the same function of the arrays that log would hold (``rows_of``)."""
+        from ffotsmc_cli.analysis.metrics import rows_of, run_rows
+
+        s = self.session
+        if self.taus.shape[0] == 0:
+            from ffotsmc_cli.logs import read_log
+
+            return run_rows(read_log(s.log_path), self.metrics)
+        ee_err, ref_ee = self.ee_err, s.ref_ee
+        return rows_of(
+            self.errors[:done], self.taus[:done], s.ref_x[:done],
+            None if ee_err is None else ee_err[:done], None if ref_ee is None else ref_ee[:done],
+            s.h, list(s.plant.revolute), self.metrics,
+        )  # fmt: skip
 
 
 # --- the batch ------------------------------------------------------------------------------
@@ -516,6 +487,7 @@ def run_batch(
     active :class:`StopFlag` to honour (a new one is entered otherwise)."""
     out: list[RunResult | BaseException | None] = [None] * len(runs)
     sims: list[tuple[int, _Sim]] = []
+    references: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     try:
         for i, r in enumerate(runs):
             refusal = batch_refusal(r.exp)
@@ -530,12 +502,13 @@ def run_batch(
                     log_path=r.log_path,
                     config_label=r.config_label,
                     overwrite=r.overwrite,
+                    reference=_shared_reference(r.exp, references),
                 )
             except Exception as exc:  # noqa: BLE001 - this run's failure; the others run
                 out[i] = exc
                 continue
             try:
-                sims.append((i, _Sim(session, r.log_ticks)))
+                sims.append((i, _Sim(session, r.log_ticks, r.metrics)))
             except BaseException as exc:
                 session.finish("crashed", f"setup: {type(exc).__name__}: {exc}")
                 session.plant.close()
@@ -568,6 +541,21 @@ def run_batch(
     return out  # type: ignore[return-value]
 
 
+def _shared_reference(
+    exp: C.Experiment, seen: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The sampled reference of ``exp`` (``run.setup.sample_reference``, as ``prepare``
+    samples it), computed once per trajectory and duration in a batch: a study's runs
+    mostly share one. Each run gets its own copy; ``prepare`` checks it as it checks
+    its own."""
+    key = exp.trajectory.model_dump_json() + "|" + exp.run.model_dump_json() + f"|{exp.n_joints}"
+    ref = seen.get(key)
+    if ref is None:
+        traj = make_trajectory(exp)
+        ref = seen[key] = sample_reference(traj, planned_samples(exp, traj), exp.run.sample_time_s)
+    return (ref[0].copy(), ref[1].copy(), ref[2].copy())
+
+
 def _crashed(sim: _Sim) -> BaseException:
     """A simulation that raised: its log closed as "crashed", the exception returned."""
     exc = sim.error
@@ -578,17 +566,76 @@ def _crashed(sim: _Sim) -> BaseException:
     return exc
 
 
+def split(planned: Sequence[int], parts: int) -> list[list[int]]:
+    """The indices of runs of ``planned`` ticks each in ``parts`` groups of about equal
+    work (longest first, each to the least loaded group; ties to the first), each
+    group in index order; no group is empty."""
+    parts = max(1, min(parts, len(planned)))
+    load = [0] * parts
+    groups: list[list[int]] = [[] for _ in range(parts)]
+    for i in sorted(range(len(planned)), key=lambda i: (-planned[i], i)):
+        g = min(range(parts), key=lambda g: (load[g], g))
+        groups[g].append(i)
+        load[g] += planned[i]
+    return [sorted(g) for g in groups if g]
+
+
 def _run_group(sims: list[_Sim], threads: int | None, stop: StopFlag) -> None:
-    """One ``Batch`` for simulations of one layout, stepped until each has ended."""
+    """Simulations of one layout, stepped until each has ended: with one thread one
+    ``Batch`` in this thread; with T threads T batches of about equal work side by
+    side, each on one thread of its own with its own controllers' kernels (which,
+    like the batch's step, run without the GIL). The controllers of a tick then run
+    in parallel as the physics does, where one batch on T threads would step the
+    physics on T threads and the controllers on one, in turn; each simulation's
+    arithmetic is the same either way."""
+    threads = threads or default_threads(len(sims))
+    parts = split([s.session.planned for s in sims], threads)
+    if len(parts) == 1:
+        _run_batch(sims, stop, "")
+        return
+    import threading
+
+    errors: list[BaseException | None] = [None] * len(parts)
+
+    def run(g: int) -> None:
+        try:
+            _run_batch([sims[i] for i in parts[g]], stop, f", one of {len(parts)} batches side by side")
+        except BaseException as exc:  # noqa: BLE001 - reported below, per batch
+            errors[g] = exc
+
+    workers = [threading.Thread(target=run, args=(g,), name=f"ffotsmc-batch-{g}") for g in range(len(parts))]
+    for w in workers:
+        w.start()
+    try:
+        for w in workers:
+            while w.is_alive():  # a timeout, so that this thread still takes SIGINT and SIGTERM
+                w.join(0.1)
+    except BaseException:  # stopped from outside while they run: they end too, logs closed
+        if stop.requested is None:
+            stop.requested = "SIGINT"
+        for w in workers:
+            w.join()
+        raise
+    for g, exc in enumerate(errors):
+        if exc is None:
+            continue
+        if not isinstance(exc, Exception):
+            raise exc
+        for i in parts[g]:  # that batch itself failed: its runs crashed, the others stand
+            if sims[i].status is None and sims[i].error is None:
+                sims[i].error = exc
+
+
+def _run_batch(sims: list[_Sim], stop: StopFlag, note: str) -> None:
+    """One ``Batch`` of one thread for ``sims``, stepped until each has ended."""
     import mujoco
     from mujoco.batch import Batch
 
     nsim = len(sims)
     arms = [s.arm for s in sims]
-    threads = threads or default_threads(nsim)
     for s in sims:
-        s.note = f"{nsim} simulations on {threads} thread{'s' if threads > 1 else ''} (mujoco.batch)"
-    batch = Batch(arms[0].model, nsim, threads, persistent=True)
+        s.note = f"{nsim} simulation{'s' if nsim > 1 else ''} on 1 thread (mujoco.batch){note}"
+    batch = Batch(arms[0].model, nsim, 1, persistent=True)
     batch.set_models([a.model for a in arms])
     spec = mujoco.mjtState.mjSTATE_INTEGRATION
     state = batch.state

@@ -73,6 +73,29 @@ class CheckState(NamedTuple):
     ee_errors: np.ndarray
 
 
+class PerturbationState(NamedTuple):
+    """A ``[perturbation]`` without extra delay, as :func:`_arm_tick` adds it
+    (``plants/perturbed.py``; ``run/batch.py`` draws it): the noise draws of every
+    tick (planned, 2, n: position, velocity) and their standard deviations, whether
+    there is noise; the external torque of every period (planned, n) and whether
+    there is one; where the drive's own torque goes when there is."""
+
+    noise: np.ndarray
+    pos_std: np.ndarray
+    vel_std: np.ndarray
+    noisy: bool
+    ext: np.ndarray
+    has_ext: bool
+    applied: np.ndarray
+
+
+def no_perturbation(n: int) -> PerturbationState:
+    """The perturbation of a plain arm: nothing is added."""
+    return PerturbationState(
+        np.zeros((0, 2, n)), np.zeros(n), np.zeros(n), False, np.zeros((0, n)), False, np.zeros(n)
+    )
+
+
 @kernel
 def _arm_tick(
     k: int,
@@ -81,6 +104,7 @@ def _arm_tick(
     sensors: Any,
     check: Any,
     drive: Any,
+    pert: Any,
     ref3: np.ndarray,
     ref_ee: np.ndarray,
     sig: np.ndarray,
@@ -101,13 +125,28 @@ def _arm_tick(
     the tick is checked (and its errors recorded), and the drive clips the torque
     into the engine's joint-torque array, the controller hearing of a clipped one.
     Returns 0, or the check's NOT_FINITE / OUT_OF_LIMITS (the torque is then not
-    applied)."""
-    sensors, check, drive = SensorState(*sensors), CheckState(*check), DriveState(*drive)
+    applied).
+
+    ``pert`` (the plain form of a :class:`PerturbationState`) adds a perturbed arm's
+    steps where ``plants/perturbed.py`` adds them on the generic loop (no extra
+    delay): white noise on the reading (``x += z * std``, the draws of tick k) before
+    the controller, and with an external torque the joint torque = the drive's +
+    tau_ext(k), the controller told of the drive's torque (which the log records).
+    :func:`no_perturbation` adds nothing, and the tick is the plain arm's."""
+    sensors, check = SensorState(*sensors), CheckState(*check)
+    drive, pert = DriveState(*drive), PerturbationState(*pert)
     x, xdot = sig[0], sig[1]
+    n = x.shape[0]
     sense(k, q, ee_true, sensors, x, xdot, row_ee)
+    if pert.noisy:
+        z = pert.noise[k]
+        for j in range(n):
+            x[j] = x[j] + z[0, j] * pert.pos_std[j]
+        for j in range(n):
+            xdot[j] = xdot[j] + z[1, j] * pert.vel_std[j]
     ref = ref3[k]
     for i in range(3):
-        for j in range(x.shape[0]):
+        for j in range(n):
             sig[2 + i, j] = ref[i, j]
         row_ee_d[i] = ref_ee[k, i]
     controller_step(x, xdot, ref[0], ref[1], ref[2], ctrl)
@@ -116,9 +155,16 @@ def _arm_tick(
     if bad:
         return bad
     tau_joint = drive.tau_joint
-    if drive_clip(tau, drive.limit, tau_joint):
+    if pert.has_ext:
+        a = pert.applied
+        drive_clip(tau, drive.limit, a)
+        controller_applied(a, tau, ctrl)
+        for j in range(n):
+            tau[j] = a[j]
+            tau_joint[j] = a[j] + pert.ext[k, j]
+    elif drive_clip(tau, drive.limit, tau_joint):
         controller_applied(tau_joint, tau, ctrl)
-        for j in range(x.shape[0]):
+        for j in range(n):
             tau[j] = tau_joint[j]
     return 0
 
@@ -157,8 +203,8 @@ def _warm_up() -> None:
         names = tuple(ctrl.signals)
         _arm_tick(
             0, one, z3, plain(sensors), plain(check), plain(DriveState(one, one.copy())),
-            np.zeros((1, 3, 1)), np.zeros((1, 3)), sig, 5 + names.index("e"), 5 + names.index("tau"),
-            z3.copy(), z3.copy(), plain(ctrl.compiled_part()),
+            plain(no_perturbation(1)), np.zeros((1, 3, 1)), np.zeros((1, 3)), sig, 5 + names.index("e"),
+            5 + names.index("tau"), z3.copy(), z3.copy(), plain(ctrl.compiled_part()),
         )  # fmt: skip
 
 
@@ -292,6 +338,7 @@ def _compiled_ticks(
     write_row, after_tick, advance = session.writer.write_row, session.after_tick, arm.advance
     sensors, drive = plain(arm.sensors), plain(arm.drive)
     tau_joint, diag, perf, tick = arm.drive.tau_joint, session.bound.diag, time.perf_counter, _arm_tick
+    pert = plain(no_perturbation(n))
     q, ee_true = np.zeros(n), np.zeros(3)  # not read at k = 0: the reset filled the sensors
     ndarray, asarray = np.ndarray, np.asarray
     tau_now, e_now = sig[tau_row], sig[e_row]
@@ -300,8 +347,9 @@ def _compiled_ticks(
             return "interrupted", f"{stop.requested} after {k} samples"
         c0 = perf()
         bad = tick(
-            k, q, ee_true, sensors, check, drive, ref3, ee_ref, sig, e_row, tau_row, row_ee, row_ee_d, ctrl
-        )
+            k, q, ee_true, sensors, check, drive, pert, ref3, ee_ref, sig, e_row, tau_row, row_ee, row_ee_d,
+            ctrl,
+        )  # fmt: skip
         compute = perf() - c0
         write_row(k, k * h, row, h, compute, 0.0, False)
         if after_tick is not None:

@@ -210,6 +210,8 @@ class RunResult:
     timing: dict[str, float] = field(default_factory=dict)
     #: Largest |e| per row, deg or mm (lock-step runs).
     peak: dict[str, float] = field(default_factory=dict)
+    #: metric -> row -> value, where the loop computed metrics (``run/batch.py``).
+    metrics: dict[str, dict[str, float | None]] = field(default_factory=dict)
 
     @property
     def duration_s(self) -> float:
@@ -504,13 +506,13 @@ def prepare(
 
     h = exp.run.sample_time_s
     cls = _plant_class(exp)
-    traj = make_trajectory(exp)
     if controller is not None:
         ctrl, variant = controller, controller.label
     else:
         ctrl = make_controller(exp, variant)
         variant = ctrl.label
     if reference is None:
+        traj = make_trajectory(exp)
         planned = planned_samples(exp, traj)
         ref_x, ref_v, ref_a = sample_reference(traj, planned, h)
     else:

@@ -151,7 +151,14 @@ def _metrics(names: Sequence[str], res: Any, log_path: Path) -> dict[str, Any]:
     from ffotsmc_cli.analysis.metrics import run_rows
     from ffotsmc_cli.logs import read_log
 
-    rows = run_rows(read_log(log_path), wanted)
+    return _metric_fields(names, res.status, run_rows(read_log(log_path), wanted))
+
+
+def _metric_fields(names: Sequence[str], status: str, rows: dict[str, Any]) -> dict[str, Any]:
+    """The row's ``metrics`` field of a run's metric rows (``analysis.metrics.run_rows``)."""
+    wanted = [m for m in names if m != "mae"]
+    if not wanted or status != "completed":
+        return {}
     return {"metrics": {m: {r: _finite_or_none(v) for r, v in rows.get(m, {}).items()} for m in wanted}}
 
 
@@ -212,10 +219,12 @@ def _run_task_batch(unit: TaskBatch) -> list[dict[str, Any]]:
                 continue
             path = _log_path(t, tmp)
             label = f"sweep {t.sweep_name} point {t.point}"
-            # The MAE and peak of a row need no ticks in the log (they come from the run's
-            # tick check): only kept logs, and the other metrics, which are read from it.
-            ticks = t.log_dir is not None or any(m != "mae" for m in t.metrics)
-            run = BatchRun(exp, text, t.variant, path, label, overwrite=True, log_ticks=ticks)
+            # A row needs no ticks in the log: the MAE and peak come from the run's tick
+            # check, the other metrics from what the tick kernel records (run/batch.py).
+            ticks = t.log_dir is not None
+            run = BatchRun(
+                exp, text, t.variant, path, label, overwrite=True, log_ticks=ticks, metrics=tuple(t.metrics)
+            )
             runs.append((len(rows) - 1, run, t))
         done = run_batch([r for _, r, _ in runs], threads=1)
         for (i, run, t), res in zip(runs, done, strict=True):
@@ -223,10 +232,7 @@ def _run_task_batch(unit: TaskBatch) -> list[dict[str, Any]]:
                 rows[i] |= {"status": "failed", "reason": f"config: {res}"}
                 continue
             if not isinstance(res, BaseException):
-                try:
-                    extra = _metrics(t.metrics, res, Path(run.log_path))
-                except Exception as exc:  # noqa: BLE001 - as run_task: the run's failure is a row
-                    res = exc
+                extra = _metric_fields(t.metrics, res.status, res.metrics)
             if isinstance(res, BaseException):
                 rows[i] |= {"status": "crashed", "reason": f"{type(res).__name__}: {res}"}
             else:
