@@ -336,3 +336,17 @@ def test_a_batched_sweep_with_metrics_stores_those_of_single_runs(tmp_path):
     single = _rows(tmp_path / "single.sqlite")
     assert single and all(r["metrics"] for r in single)
     assert _rows(tmp_path / "batch.sqlite") == single
+
+
+def test_threads_share_the_runs_by_their_ticks():
+    """T threads run T one-thread batches side by side (``run/batch.py``), each of about
+    the same number of ticks: the longest run first, each to the least loaded batch."""
+    from ffotsmc_cli.run.batch import split
+
+    assert split([100] * 5, 2) == [[0, 2, 4], [1, 3]]
+    assert split([300, 100, 100, 100], 2) == [[0], [1, 2, 3]]
+    assert split([10, 10], 4) == [[0], [1]]  # never an empty batch
+    assert split([7, 7, 7], 1) == [[0, 1, 2]]
+    groups = split([50, 40, 30, 20, 10, 5], 3)
+    assert sorted(i for g in groups for i in g) == list(range(6))
+    assert [sum([50, 40, 30, 20, 10, 5][i] for i in g) for g in groups] == [55, 50, 50]

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ffotsmc_cli.analysis.stats import CONFIDENCE, median_interval, order_holds, wilson_interval
+from ffotsmc_cli.analysis.stats import CONFIDENCE, median, median_interval, order_holds, wilson_interval
 
 
 @dataclass
@@ -50,20 +50,10 @@ class Cell:
         self.n = len(got)
         self.completed = sum(1 for v in got if math.isfinite(v))
         if got:
-            self.median = _median(got)
+            self.median = median(got)  # inf where the middle ones did not complete
             self.low, self.high, self.coverage = median_interval(got)
         else:
             self.median = self.low = self.high = self.coverage = math.nan
-
-
-def _median(values: list[float]) -> float:
-    xs = sorted(values)
-    n = len(xs)
-    mid = n // 2
-    if n % 2:
-        return xs[mid]
-    a, b = xs[mid - 1], xs[mid]
-    return math.inf if math.isinf(a) or math.isinf(b) else (a + b) / 2
 
 
 @dataclass

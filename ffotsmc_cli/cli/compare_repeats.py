@@ -37,7 +37,7 @@ def compare_repeats(  # noqa: PLR0913 - the options of compare that apply
     from ffotsmc_cli.analysis.repeats import render_repeats, tables_from_repeats
     from ffotsmc_cli.config import ConfigError
     from ffotsmc_cli.logs import LogError
-    from ffotsmc_cli.run.repeats import MAX_REPEATS, describe, run_repeats
+    from ffotsmc_cli.run.repeats import MAX_REPEATS, describe, run_repeats, start_override
 
     if live_asked:
         raise _fail(
@@ -47,8 +47,6 @@ def compare_repeats(  # noqa: PLR0913 - the options of compare that apply
         raise _fail(f"--repeats: expected 1 to {MAX_REPEATS}, got {repeats}")
     if not 0 <= seed < 2**63:
         raise _fail(f"--repeat-seed: expected 0 to 2^63 - 1, got {seed}")
-    from ffotsmc_cli.run.repeats import start_override
-
     try:
         start_override(exp, 0, seed)  # a plant without a start to vary: refused before any run
     except ConfigError as exc:
@@ -57,7 +55,7 @@ def compare_repeats(  # noqa: PLR0913 - the options of compare that apply
     try:
         done = run_repeats(
             path, sets, names, repeats, seed=seed, log_dir=log_dir, jobs=jobs, config_label=str(path),
-            progress=False if quiet else None,
+            progress=False if quiet else None, base=exp,
         )  # fmt: skip
     except ConfigError as exc:
         raise _fail(_with_path(path, exc)) from None

@@ -93,16 +93,19 @@ def run_repeats(
     jobs: int | None = None,
     config_label: str = "",
     progress: bool | None = None,
+    base: C.Experiment | None = None,
 ) -> Repeats:
     """``repeats`` paired repeats of every variant of the config ``path`` (with the
     ``--set`` overrides ``sets``). Logs go to
     ``<log_dir>/<name>-compare-<stamp>/repeat-NNN/<VARIANT>.mcap``; the runs share the
-    worker pool and the stop rules of :func:`~ffotsmc_cli.run.compare.run_tasks`."""
+    worker pool and the stop rules of :func:`~ffotsmc_cli.run.compare.run_tasks`.
+    ``base``: the config already loaded from ``path`` with ``sets`` (not read again)."""
     import os
 
     if not 1 <= repeats <= MAX_REPEATS:
         raise C.ConfigError(f"--repeats: expected 1 to {MAX_REPEATS}, got {repeats}")
-    base, _ = C.load_experiment(path, parse_overrides(sets))
+    if base is None:
+        base, _ = C.load_experiment(path, parse_overrides(sets))
     names = list(dict.fromkeys(resolve(base, v)[1] for v in variants))  # checked before any run
     overrides = [start_override(base, r, seed) for r in range(repeats)]
     loaded = [C.load_experiment(path, parse_overrides([*sets, ov])) for ov in overrides]
