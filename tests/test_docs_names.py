@@ -49,6 +49,7 @@ CLI_COMMANDS = {
     "emulate",
     "sweep",
     "tune",
+    "tune-budget",
     "reproduce",
     "report",
 }

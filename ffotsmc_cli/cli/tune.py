@@ -319,5 +319,57 @@ def _comparison(  # noqa: PLR0913
     typer.echo(f"\nreproduce the {which} table: ffotsmc compare " + " ".join(str(targets[v]) for v in names))
 
 
+def tune_budget(
+    storages: list[str] = typer.Argument(
+        ..., help="Tuning storages: SQLite files (or Optuna URLs), one per tuner seed."
+    ),
+    budgets: str | None = typer.Option(
+        None, "--budgets", help="Comma list of trial counts (default: 10, 25, 50, 100, ... to the studies')."
+    ),
+    fmt: str = typer.Option("table", "--format", help="table | markdown | json."),
+    out: Path | None = typer.Option(
+        None, "--out", help="Write the report here too (not replaced unless --force)."
+    ),
+    force: bool = typer.Option(False, "--force", help="Replace --out if it exists."),
+) -> None:
+    """How a tuned comparison depends on the budget and the tuner's seed, from stored studies.
+
+    Reads the studies of `ffotsmc tune --variants ...` (one storage per --seed) and,
+    without running anything, scores each controller's best trial within each budget
+    (the geometric mean of its rows' MAE), ranks them per seed, says from which budget
+    each ranking stops changing, and for every pair how many seeds agree (sign test).
+    See docs/tuning.md."""
+    from ffotsmc_cli.config.types import ConfigError
+    from ffotsmc_cli.tune.budget import budget_table, read_tunings, render
+
+    if fmt not in ("table", "markdown", "json"):
+        raise fail(f"--format: expected table, markdown or json, got {fmt!r}")
+    wanted = None
+    if budgets is not None:
+        try:
+            wanted = [int(b) for b in budgets.split(",") if b.strip()]
+        except ValueError:
+            raise fail(f"--budgets: expected a comma list of whole numbers, got {budgets!r}") from None
+        if not wanted or len(wanted) > 1000:
+            raise fail("--budgets: give 1 to 1000 trial counts")
+    if out is not None:
+        problem = folder_problem(out.parent) or (
+            f"{out} exists (use --force to replace it)" if out.exists() and not force else None
+        )
+        if problem:
+            raise fail(f"--out: {problem}")
+    try:
+        text = render(budget_table(read_tunings(storages), wanted), fmt)
+    except ConfigError as exc:
+        raise fail(str(exc)) from None
+    typer.echo(text)
+    if out is not None:
+        try:
+            out.write_text(text + "\n")
+        except OSError as exc:
+            raise fail(f"--out: cannot write {out}: {exc}") from None
+
+
 def register(app: typer.Typer) -> None:
     app.command("tune")(tune)
+    app.command("tune-budget")(tune_budget)
