@@ -107,25 +107,40 @@ def test_a_run_that_cannot_start_is_its_own_failure(tmp_path):
     assert out[1].status == "completed"
 
 
-def test_compare_of_a_mujoco_config_runs_one_batch_with_the_per_run_logs(tmp_path):
-    """``compare --batch`` of a MuJoCo config runs its variants in one batch in this process;
-    each variant's log holds what the per-run path writes (the metadata too, but for
-    the time, process and machine of the run), and the results are the same."""
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_compare_of_a_mujoco_config_runs_batches_with_the_per_run_logs(jobs, tmp_path):
+    """``compare`` of a MuJoCo config runs its variants in batches by default: with one
+    job one batch in this process, with two the variants shared between two worker
+    processes, one batch each. Each variant's log holds what the per-run path
+    (``--no-batch``) writes (the metadata too, but for the time, process and machine
+    of the run), and the results are the same."""
     from ffotsmc_cli.run.compare import run_variants
 
     exp, text, _ = _point("FFOTSMCSPO", [])
     names = ["SMCSPO", "FFOTSMCSPO", "PID"]
     per_run = run_variants(exp, text, names, log_dir=tmp_path / "a", jobs=1, progress=False, batch=False)
-    batched = run_variants(exp, text, names, log_dir=tmp_path / "b", progress=False, batch=True)
+    batched = run_variants(exp, text, names, log_dir=tmp_path / "b", jobs=jobs, progress=False)
     assert [r.variant for r in batched.results] == names
     timing = {"started_utc", "pid", "provenance"}
+    notes = []
     for a, b in zip(per_run.results, batched.results, strict=True):
         _same_run(a, a.log_path, b, b.log_path)
         la, lb = read_log(a.log_path), read_log(b.log_path)
-        assert lb.end["batch"].startswith("3 simulations on ") and "batch" not in la.end
+        assert "batch" not in la.end
+        notes.append(lb.end["batch"])
         assert {k: v for k, v in la.meta.items() if k not in timing} == {
             k: v for k, v in lb.meta.items() if k not in timing
         }
+    if jobs == 1:
+        assert notes == ["3 simulations on 1 thread (mujoco.batch)"] * 3
+    else:  # SMCSPO and PID in one worker's batch, FFOTSMCSPO in the other's
+        assert notes == [
+            "2 simulations on 1 thread (mujoco.batch)",
+            "1 simulation on 1 thread (mujoco.batch)",
+            "2 simulations on 1 thread (mujoco.batch)",
+        ]
+        pids = [read_log(r.log_path).meta["pid"] for r in batched.results]
+        assert pids[0] == pids[2] != pids[1]
 
 
 def _mujoco_sweep(tmp_path, samples: int = 3, extra: str = "") -> object:
@@ -275,14 +290,17 @@ def test_no_batch_outlives_its_runs(tmp_path):
     assert held == []
 
 
-@pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
-def test_a_signal_ends_every_run_of_a_batched_compare_with_its_log_closed(tmp_path, sig, code):
-    """SIGINT or SIGTERM to ``compare`` of a MuJoCo config (one batch, one process) ends
-    every run "interrupted" at the same tick, each log closed, and the exit code says
-    which signal it was."""
+@pytest.mark.parametrize(
+    "sig,code,jobs", [(signal.SIGINT, 130, 1), (signal.SIGTERM, 143, 1), (signal.SIGTERM, 143, 2)]
+)
+def test_a_signal_ends_every_run_of_a_batched_compare_with_its_log_closed(tmp_path, sig, code, jobs):
+    """SIGINT or SIGTERM to ``compare`` of a MuJoCo config ends every run "interrupted",
+    each log closed, and the exit code says which signal it was: with ``-j 1`` (one
+    batch, one process) all at the same tick, with ``-j 2`` (a batch in each of two
+    worker processes) each where its worker stopped."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "ffotsmc_cli.cli", "compare", str(CONFIG), "--variants", "SMCSPO,PID",
-         "--set", "run.duration_s=600", "--batch", "--log-dir", str(tmp_path / "logs"), "-q",
+         "--set", "run.duration_s=600", "-j", str(jobs), "--log-dir", str(tmp_path / "logs"), "-q",
          "--format", "json"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
@@ -301,7 +319,9 @@ def test_a_signal_ends_every_run_of_a_batched_compare_with_its_log_closed(tmp_pa
     assert [p.stem for p in logs] == ["PID", "SMCSPO"]
     ends = [read_log(p) for p in logs]
     assert all(log.status == "interrupted" and log.end["reason"].startswith(sig.name) for log in ends)
-    assert ends[0].samples == ends[1].samples > 0
+    assert all(log.samples > 0 for log in ends)
+    if jobs == 1:
+        assert ends[0].samples == ends[1].samples
 
 
 def test_a_mujoco_sweep_on_dask_runs_batches_with_the_rows_of_single_runs(tmp_path):

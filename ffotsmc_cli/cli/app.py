@@ -247,12 +247,12 @@ def compare(
     grpc_port: int = _view.LIVE_GRPC_PORT,
     web_port: int = _view.LIVE_WEB_PORT,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress on stderr."),
-    batch: bool = typer.Option(
-        False,
+    batch: bool | None = typer.Option(
+        None,
         "--batch/--no-batch",
-        help="MuJoCo configs: run the variants as one mujoco.batch in this process (the same logs "
-        "and numbers; slower than the default worker processes for one comparison, see the README's "
-        "benchmarks).",
+        help="MuJoCo configs: the variants shared among the --jobs worker processes, each running its "
+        "share as one mujoco.batch (the default there; the same logs and numbers); --no-batch: a "
+        "process per run.",
     ),
     metrics: str = typer.Option(
         "mae",

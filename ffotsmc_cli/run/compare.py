@@ -103,15 +103,19 @@ def _run(exp: C.Experiment, text: str, variant: str, path: Path, label: str, vie
     )
 
 
-def _worker(conn: Connection, parent: int, task: tuple) -> None:
+def _worker(conn: Connection, parent: int, task: tuple | list[tuple]) -> None:
+    """One run (a task), or a batch of runs (a list of tasks, ``run/batch.py``, one thread)."""
     # Not the parent's handlers (module docstring); the run's StopFlag replaces these
     # while its loop runs.
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _interrupt_once)
     die_with_parent(parent)
-    exp, text, variant, path, label, view = task
     try:
-        msg: tuple = ("ok", _run(exp, text, variant, path, label, view))
+        if isinstance(task, list):
+            msg: tuple = ("batch", _run_batch(task))
+        else:
+            exp, text, variant, path, label, view = task
+            msg = ("ok", _run(exp, text, variant, path, label, view))
     except BaseException as exc:  # noqa: BLE001 - reported to the parent as a failed run
         msg = ("error", f"{type(exc).__name__}: {exc}")
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -119,6 +123,17 @@ def _worker(conn: Connection, parent: int, task: tuple) -> None:
     with contextlib.suppress(OSError, EOFError):  # the parent may be gone (then so is the pipe)
         conn.send(msg)
     conn.close()
+
+
+def _run_batch(tasks: list[tuple]) -> list[tuple[str, Any]]:
+    """The tasks as one batch on one thread: per task ("ok", its RunResult) or ("error",
+    why it could not start or crashed)."""
+    from ffotsmc_cli.run.batch import BatchRun, run_batch
+
+    done = run_batch([BatchRun(*t[:5]) for t in tasks], threads=1)
+    return [
+        ("error", f"{type(r).__name__}: {r}") if isinstance(r, BaseException) else ("ok", r) for r in done
+    ]
 
 
 def _failed(exp: C.Experiment, variant: str, path: Path, status: str, reason: str) -> RunResult:
@@ -177,7 +192,7 @@ def run_variants(
     config_label: str = "",
     progress: bool | None = None,
     view: Any = None,
-    batch: bool = False,
+    batch: bool | None = None,
 ) -> Comparison:
     """Run the same experiment once per variant (everything else identical).
 
@@ -185,25 +200,32 @@ def run_variants(
     processes (module docstring), one after the other for a wall-clock plant (one
     arm: never two runs on its bus at once) or with ``jobs = 1``. ``progress``:
     None = when stderr is a terminal. ``view``: a live view (``viewer.live.LiveViewSpec``),
-    one recording per run. ``batch``: a MuJoCo config's runs go in one batch in this
-    process (``run/batch.py``; the same logs and numbers; ``jobs``: its threads), the
-    others as above. Not the default: for the few runs of one comparison the worker
-    processes finish sooner (``benchmarks/bench_batch.py``, README); batches pay
-    where there are many runs (sweeps, tuning).
+    one recording per run. ``batch`` (None: where the plant batches): a MuJoCo
+    config's runs are shared among ``jobs`` worker processes, each running its share
+    as one batch on one thread (``run/batch.py``; the same logs and numbers, with the
+    guarantees above per worker), or with ``jobs = 1`` as one batch in this process;
+    False: a worker process per run. ``benchmarks/bench_batch.py`` times both.
     """
-    from ffotsmc_cli.run.batch import batch_refusal
+    from ffotsmc_cli.run.batch import batch_refusal, split
 
     variants = list(dict.fromkeys(resolve(exp, v)[1] for v in variants))  # checked before forking
     folder = _claim_folder(Path(log_dir or exp.log.dir), f"{exp.name}-compare-{utc_stamp()}")
     tasks = [(exp, config_text, v, folder / f"{v}.mcap", config_label, view) for v in variants]
-    if batch and batch_refusal(exp, view) is None:
-        return _in_batch(tasks, jobs)
     jobs = max(1, jobs or min(len(tasks), os.cpu_count() or 1))
+    if batch is not False and batch_refusal(exp, view) is None:
+        if jobs == 1 or len(tasks) == 1 or "fork" not in mp.get_all_start_methods():
+            return _in_batch(tasks, 1)
+        warm_up_for(exp)  # the workers inherit the compiled kernels
+        bar = _Progress(sys.stderr.isatty() if progress is None else progress, len(tasks))
+        try:
+            return _parallel(tasks, jobs, bar.update, split([1] * len(tasks), jobs))
+        finally:
+            bar.close()
     return run_tasks(tasks, jobs=jobs, progress=progress)
 
 
 def _in_batch(tasks: list[tuple], threads: int | None) -> Comparison:
-    """The tasks as one batch in this process (``run/batch.py``), ``threads`` its threads;
+    """The tasks as one batch in this process (``run/batch.py``), on ``threads`` threads;
     a run that could not start or crashed is a "crashed" result, as a worker's is."""
     from ffotsmc_cli.run.batch import BatchRun, run_batch
 
@@ -274,24 +296,27 @@ def _serial(tasks: list[tuple], update: Callable[[int, list[str]], None]) -> Com
     return out
 
 
-def _parallel(tasks: list[tuple], jobs: int, update: Callable[[int, list[str]], None]) -> Comparison:
+def _parallel(
+    tasks: list[tuple],
+    jobs: int,
+    update: Callable[[int, list[str]], None],
+    groups: list[list[int]] | None = None,
+) -> Comparison:
+    """The tasks in worker processes, at most ``jobs`` at once: each task a worker of its
+    own, or with ``groups`` (lists of task indices) each group one worker that runs its
+    tasks as one batch (``run/batch.py``)."""
     ctx = mp.get_context("fork")
     parent = os.getpid()
     out = Comparison()
     done: dict[int, RunResult] = {}  # by task index: a variant may run more than once (repeats)
-    pending = list(enumerate(tasks))
-    running: dict[Connection, tuple[mp.process.BaseProcess, int, tuple]] = {}
+    units = [[i] for i in range(len(tasks))] if groups is None else [list(g) for g in groups]
+    pending = [(ids, tasks[ids[0]] if groups is None else [tasks[i] for i in ids]) for ids in units]
+    running: dict[Connection, tuple[mp.process.BaseProcess, list[int], Any]] = {}
     stop_seen_at: float | None = None  # when the parent saw the stop
     stop_sent_at: float | None = None  # when it passed the stop on
 
-    def finish(conn: Connection) -> None:
-        proc, i, task = running.pop(conn)
-        try:
-            kind, payload = conn.recv()
-        except (EOFError, OSError):
-            kind, payload = "died", None
-        conn.close()
-        proc.join(timeout=STOP_GRACE_S)
+    def one(i: int, kind: str, payload: Any, proc: mp.process.BaseProcess) -> None:
+        task = tasks[i]
         v, path = task[2], task[3]
         if kind == "ok":
             done[i] = payload
@@ -311,12 +336,30 @@ def _parallel(tasks: list[tuple], jobs: int, update: Callable[[int, list[str]], 
             status = "interrupted" if stop.requested else "crashed"
             done[i] = _failed(task[0], v, path, status, f"worker process died ({how})")
 
+    def finish(conn: Connection) -> None:
+        proc, ids, _ = running.pop(conn)
+        try:
+            kind, payload = conn.recv()
+        except (EOFError, OSError):
+            kind, payload = "died", None
+        conn.close()
+        proc.join(timeout=STOP_GRACE_S)
+        if kind == "batch":
+            for i, (k, p) in zip(ids, payload, strict=True):
+                one(i, k, p, proc)
+        else:  # one run's result, or what ended the worker (for each of its runs)
+            for i in ids:
+                one(i, kind, payload, proc)
+
+    def names(unit: Any) -> list[str]:
+        return [t[2] for t in unit] if isinstance(unit, list) else [unit[2]]
+
     with StopFlag() as stop:
         while pending or running:
             now = time.monotonic()
             if stop.requested and stop_seen_at is None:
                 out.stopped_by = stop.requested
-                out.not_run = [t[2] for _, t in pending]
+                out.not_run = [v for _, u in pending for v in names(u)]
                 pending.clear()
                 stop_seen_at = now
             if stop_seen_at is not None and stop_sent_at is None and now - stop_seen_at >= GROUP_GRACE_S:
@@ -325,13 +368,14 @@ def _parallel(tasks: list[tuple], jobs: int, update: Callable[[int, list[str]], 
                     with contextlib.suppress(ProcessLookupError):
                         os.kill(proc.pid, signal.SIGTERM)
             while pending and len(running) < jobs and not stop.requested:
-                i, task = pending.pop(0)
+                ids, unit = pending.pop(0)
                 recv, send = ctx.Pipe(duplex=False)
-                proc = ctx.Process(target=_worker, args=(send, parent, task), name=f"compare-{task[2]}")
+                name = f"compare-{'+'.join(names(unit))}"
+                proc = ctx.Process(target=_worker, args=(send, parent, unit), name=name)
                 proc.start()
                 send.close()
-                running[recv] = (proc, i, task)
-            update(len(done), [t[2] for _, _, t in running.values()])
+                running[recv] = (proc, ids, unit)
+            update(len(done), [v for _, _, u in running.values() for v in names(u)])
             for conn in wait(list(running), timeout=0.1):
                 finish(conn)  # type: ignore[arg-type]
             if stop_sent_at is not None and time.monotonic() - stop_sent_at > STOP_GRACE_S:
