@@ -19,8 +19,10 @@ simulation-tick = wall / (N x ticks):
   in batches (one per worker) and per run (``--batch 1``), start to end.
 
 Then, unless ``--no-cli``, ``ffotsmc compare --variants all`` of the config (the
-default worker processes, and ``--batch -j 2``) against one ``ffotsmc run`` of it,
-each a new process, start to exit, logs written.
+default: the five runs shared between two worker processes, one batch each;
+``--no-batch``: a worker process per run; ``-j 1``: one batch in one process)
+against one ``ffotsmc run`` of it, each a new process, start to exit, logs
+written, best of ``--repeat`` (default 3) each, taking turns.
 Prints a markdown table. Not a test: numbers depend on the machine and its load.
 """
 
@@ -173,6 +175,7 @@ def main() -> None:
     ap.add_argument("--threads", default="1,2", help="the batches' threads, a comma list")
     ap.add_argument("--duration", type=float, default=37.5, help="seconds of each run (37.5: the task)")
     ap.add_argument("--no-cli", action="store_true", help="skip the compare / run processes")
+    ap.add_argument("--repeat", type=int, default=3, help="times each process is timed (best kept)")
     a = ap.parse_args()
     exp, _ = load_experiment(CONFIG, parse_overrides([f"run.duration_s={a.duration}"]))
     h = exp.run.sample_time_s
@@ -197,28 +200,22 @@ def main() -> None:
         cli_rows = []
         if not a.no_cli:
             logs = tmp / "logs"
-            run = cli_wall(["run", str(CONFIG), "-q", "--log", str(tmp / "run.mcap")], ROOT)
-            cmp = cli_wall(["compare", str(CONFIG), "--variants", "all", "-q", "--log-dir", str(logs)], ROOT)
-            bat = cli_wall(
-                [
-                    "compare",
-                    str(CONFIG),
-                    "--variants",
-                    "all",
-                    "--batch",
-                    "-j",
-                    "2",
-                    "-q",
-                    "--log-dir",
-                    str(logs),
-                ],
-                ROOT,
-            )
-            cli_rows = [
-                ("`ffotsmc run` (1 run)", run),
-                ("`ffotsmc compare --variants all` (5 runs, 2 worker processes: the default)", cmp),
-                ("`ffotsmc compare --variants all --batch -j 2` (5 runs, one batch, 2 threads)", bat),
-            ]
+            compare = ["compare", str(CONFIG), "--variants", "all", "-q", "--log-dir", str(logs)]
+            commands = [
+                ("`ffotsmc run` (1 run)",
+                 ["run", str(CONFIG), "-q", "--log", str(tmp / "run.mcap"), "--force"]),
+                ("`ffotsmc compare --variants all` (5 runs, 2 worker processes, one batch each: the default)",
+                 compare),
+                ("`ffotsmc compare --variants all --no-batch` (5 runs, a worker process per run)",
+                 [*compare, "--no-batch"]),
+                ("`ffotsmc compare --variants all -j 1` (5 runs, one batch in one process)",
+                 [*compare, "-j", "1"]),
+            ]  # fmt: skip
+            best = [float("inf")] * len(commands)
+            for _ in range(a.repeat):
+                for i, (_, args) in enumerate(commands):
+                    best[i] = min(best[i], cli_wall(args, ROOT))
+            cli_rows = [(what, wall) for (what, _), wall in zip(commands, best, strict=True)]
     print(f"N = {nsim} simulations of {a.duration:g} s ({ticks} ticks), CPUs: {os.cpu_count()}\n")
     print("| what | wall s | us per simulation-tick | aggregate real-time factor |")
     print("|---|---|---|---|")
@@ -230,7 +227,7 @@ def main() -> None:
         for what, wall in cli_rows:
             print(f"| {what} | {wall:.2f} |")
         ratios = [w / cli_rows[0][1] for _, w in cli_rows[1:]]
-        print(f"\ncompare / run: {ratios[0]:.2f}x, with --batch {ratios[1]:.2f}x")
+        print(f"\ncompare / run: {ratios[0]:.2f}x; --no-batch {ratios[1]:.2f}x; -j 1 {ratios[2]:.2f}x")
 
 
 if __name__ == "__main__":
