@@ -370,3 +370,24 @@ def test_threads_share_the_runs_by_their_ticks():
     groups = split([50, 40, 30, 20, 10, 5], 3)
     assert sorted(i for g in groups for i in g) == list(range(6))
     assert [sum([50, 40, 30, 20, 10, 5][i] for i in g) for g in groups] == [55, 50, 50]
+
+
+def test_repeats_of_a_mujoco_config_run_in_batches_with_the_numbers_of_single_runs(tmp_path):
+    """``compare --repeats`` of a MuJoCo config runs its repeats in batches (in the worker
+    processes); every repeat's result is that of a single run of its config."""
+    from ffotsmc_cli.run.repeats import run_repeats, start_override
+
+    names = ["SMCSPO", "PID"]
+    done = run_repeats(CONFIG, SHORT, names, 3, seed=5, log_dir=tmp_path / "logs", jobs=2, progress=False)
+    assert len(done.results) == 3 and not done.not_run
+    base, _ = load_experiment(CONFIG, parse_overrides(SHORT))
+    for r, got in enumerate(done.results):
+        exp, text = load_experiment(CONFIG, parse_overrides([*SHORT, start_override(base, r, 5)]))
+        for res in got:
+            log = tmp_path / "s.mcap"
+            single = run_experiment(exp, text, variant=res.variant, log_path=log, progress=False)
+            log.unlink()
+            assert (res.status, res.samples, res.mae, res.peak) == (
+                single.status, single.samples, single.mae, single.peak
+            )
+            assert read_log(res.log_path).end["batch"].endswith("(mujoco.batch)")

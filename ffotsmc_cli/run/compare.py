@@ -206,22 +206,39 @@ def run_variants(
     guarantees above per worker), or with ``jobs = 1`` as one batch in this process;
     False: a worker process per run. ``benchmarks/bench_batch.py`` times both.
     """
-    from ffotsmc_cli.run.batch import batch_refusal, split
+    from ffotsmc_cli.run.batch import batch_refusal
 
     variants = list(dict.fromkeys(resolve(exp, v)[1] for v in variants))  # checked before forking
     folder = _claim_folder(Path(log_dir or exp.log.dir), f"{exp.name}-compare-{utc_stamp()}")
     tasks = [(exp, config_text, v, folder / f"{v}.mcap", config_label, view) for v in variants]
     jobs = max(1, jobs or min(len(tasks), os.cpu_count() or 1))
     if batch is not False and batch_refusal(exp, view) is None:
-        if jobs == 1 or len(tasks) == 1 or "fork" not in mp.get_all_start_methods():
-            return _in_batch(tasks, 1)
-        warm_up_for(exp)  # the workers inherit the compiled kernels
-        bar = _Progress(sys.stderr.isatty() if progress is None else progress, len(tasks))
-        try:
-            return _parallel(tasks, jobs, bar.update, split([1] * len(tasks), jobs))
-        finally:
-            bar.close()
+        return run_batched(tasks, jobs=jobs, progress=progress)
     return run_tasks(tasks, jobs=jobs, progress=progress)
+
+
+#: The most runs one worker's batch takes in :func:`run_batched` (each run holds its
+#: reference, arm and log writer in memory; a sweep's batches have the same bound).
+BATCH_MAX = 20
+
+
+def run_batched(tasks: list[tuple], *, jobs: int, progress: bool | None = None) -> Comparison:
+    """Tasks of one MuJoCo arm (``run.batch.batch_refusal`` is None for each) in batches
+    (``run/batch.py``): shared among ``jobs`` worker processes, one batch of at most
+    :data:`BATCH_MAX` runs each at a time, with the guarantees of the module
+    docstring per worker; with ``jobs = 1`` one batch in this process. The same logs
+    and numbers as :func:`run_tasks`."""
+    from ffotsmc_cli.run.batch import split
+
+    if jobs <= 1 or len(tasks) == 1 or "fork" not in mp.get_all_start_methods():
+        return _in_batch(tasks, 1)
+    warm_up_for(tasks[0][0])  # the workers inherit the compiled kernels
+    groups = split([1] * len(tasks), max(jobs, -(-len(tasks) // BATCH_MAX)))
+    bar = _Progress(sys.stderr.isatty() if progress is None else progress, len(tasks))
+    try:
+        return _parallel(tasks, jobs, bar.update, groups)
+    finally:
+        bar.close()
 
 
 def _in_batch(tasks: list[tuple], threads: int | None) -> Comparison:

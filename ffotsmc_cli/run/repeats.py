@@ -37,7 +37,8 @@ import numpy as np
 import ffotsmc_cli.config as C
 from ffotsmc_cli.config.overrides import parse_overrides
 from ffotsmc_cli.plants.base import plant_class
-from ffotsmc_cli.run.compare import Comparison, _claim_folder, run_tasks
+from ffotsmc_cli.run.batch import batch_refusal
+from ffotsmc_cli.run.compare import Comparison, _claim_folder, run_batched, run_tasks
 from ffotsmc_cli.run.controllers import resolve
 from ffotsmc_cli.run.setup import RunResult, utc_stamp
 
@@ -117,7 +118,10 @@ def run_repeats(
         sub.mkdir()
         tasks += [(exp, text, v, sub / f"{v}.mcap", config_label, None) for v in names]
     jobs = max(1, jobs or min(len(tasks), os.cpu_count() or 1))
-    done: Comparison = run_tasks(tasks, jobs=jobs, progress=progress)
+    if batch_refusal(base) is None:  # a MuJoCo arm: the repeats in batches (run/batch.py)
+        done: Comparison = run_batched(tasks, jobs=jobs, progress=progress)
+    else:
+        done = run_tasks(tasks, jobs=jobs, progress=progress)
     out = Repeats(names, seed=seed, stopped_by=done.stopped_by, folder=folder)
     by_task = {(Path(r.log_path).parent.name, r.variant): r for r in done.results}
     for r in range(repeats):
