@@ -73,8 +73,8 @@ def test_the_scores_are_the_best_trials_geometric_means(tunings):
             ranking = sorted(want, key=want.get)
             assert got["ranking"][str(seed)][str(budget)] == ranking
     pair = got["pairs"][0]
-    assert pair["seeds"] == 2 and pair["seeds_ahead"] in (1, 2)
-    assert pair["sign_p"] == (0.5 if pair["seeds_ahead"] == 2 else 1.0)
+    assert pair["seeds"] == 2 and pair["seeds_ahead"] >= pair["seeds_behind"]
+    assert pair["sign_p"] == (0.5 if (pair["seeds_ahead"], pair["seeds_behind"]) == (2, 0) else 1.0)
 
 
 def test_the_default_budgets_end_at_the_studies_size_and_the_table_prints(tunings):
@@ -106,8 +106,23 @@ def test_unanimous_seeds_have_the_sign_tests_closed_form(k):
         (s, c): [Trial(0, 1.0, {"a": 1.0 + (c == "SMCSPO")})] for s in range(k) for c in ("SMCSPO", "TSMCSPO")
     }
     t = budget_table(trials)
-    assert t.ahead("TSMCSPO", "SMCSPO") == k
-    assert t.sign_p(k) == pytest.approx(min(1.0, 2.0 ** (1 - k)), rel=1e-15)
+    assert t.ahead("TSMCSPO", "SMCSPO") == (k, 0)
+    assert t.sign_p(k, 0) == pytest.approx(min(1.0, 2.0 ** (1 - k)), rel=1e-15)
+
+
+def test_ties_and_unscored_seeds_are_dropped_from_the_sign_test():
+    a, b = "TSMCSPO", "SMCSPO"
+    scores = {0: (1.0, 2.0), 1: (1.0, 2.0), 2: (3.0, 3.0), 3: (None, None), 4: (1.0, None), 5: (None, 1.0)}
+    trials = {
+        (s, c): [Trial(0, 1.0, {"r": v}) if v is not None else Trial(0, None, None)]
+        for s, pair in scores.items()
+        for c, v in zip((a, b), pair, strict=True)
+    }
+    t = budget_table(trials)
+    assert t.ahead(a, b) == (3, 1)  # seeds 0, 1, 4 for a; 5 for b; 2 (tie) and 3 (none) dropped
+    # two-sided sign test of 3 against 1: 2 * P(X >= 3 | n = 4) = 2 * 5/16
+    assert t.sign_p(3, 1) == pytest.approx(0.625, rel=1e-15)
+    assert t.sign_p(0, 0) == 1.0
 
 
 def test_bad_storages_are_one_line(tmp_path, tunings):
@@ -126,6 +141,12 @@ def test_bad_storages_are_one_line(tmp_path, tunings):
     r = _cli("tune-budget", str(other))
     assert r.returncode == 2 and "without Optuna's tables" in r.stderr
     assert other.read_bytes() == before  # not given Optuna's tables
+    stored = tunings[0].read_bytes()
+    assert _cli("tune-budget", f"sqlite:///{tunings[0]}").returncode == 0
+    assert tunings[0].read_bytes() == stored  # read through a copy: not a byte changed
+    r = _cli("tune-budget", f"sqlite:///{tmp_path / 'missing.db'}")
+    assert r.returncode == 2 and "no such tuning storage" in r.stderr
+    assert not (tmp_path / "missing.db").exists()
     r = _cli("tune-budget", str(tunings[0]), str(tunings[0]))
     assert r.returncode == 2 and "give each tuning once" in r.stderr
     r = _cli("tune-budget", str(tunings[0]), "--budgets", "5,x")

@@ -513,6 +513,8 @@ class MuJoCoArm(SimulatedArm):
         n = self.n_joints
         if q.shape[1] != n:
             raise ValueError(f"forward_kinematics: expected (N, {n}) joint positions, got {q.shape}")
+        if self.model.nmocap:  # a mocap body's pose lives in the data, not the model
+            return self._forward_kinematics(q)
         key = self._fk_key(q)
         hit = _FK_MEMO.get(key)
         if hit is not None:
@@ -529,8 +531,8 @@ class MuJoCoArm(SimulatedArm):
         m = self.model
         h = hashlib.sha256()
         for a in (
-            m.body_parentid, m.body_pos, m.body_quat, m.body_jntadr, m.body_jntnum, m.jnt_type,
-            m.jnt_bodyid, m.jnt_qposadr, m.jnt_pos, m.jnt_axis, m.qpos0,
+            m.body_parentid, m.body_mocapid, m.body_pos, m.body_quat, m.body_jntadr, m.body_jntnum,
+            m.jnt_type, m.jnt_bodyid, m.jnt_qposadr, m.jnt_pos, m.jnt_axis, m.qpos0,
             np.asarray(self._off, dtype=np.float64),
             np.array([self._ee, int(self._has_offset), self.n_joints]),
             np.ascontiguousarray(q),

@@ -598,8 +598,9 @@ def _run_group(sims: list[_Sim], threads: int | None, stop: StopFlag) -> None:
     errors: list[BaseException | None] = [None] * len(parts)
 
     def run(g: int) -> None:
-        try:
-            _run_batch([sims[i] for i in parts[g]], stop, f", one of {len(parts)} batches side by side")
+        try:  # numpy's error state is per thread: as the calling thread's (run_batch)
+            with np.errstate(over="ignore", invalid="ignore"):
+                _run_batch([sims[i] for i in parts[g]], stop, f", one of {len(parts)} batches side by side")
         except BaseException as exc:  # noqa: BLE001 - reported below, per batch
             errors[g] = exc
 

@@ -227,7 +227,8 @@ def run_batched(tasks: list[tuple], *, jobs: int, progress: bool | None = None) 
     (``run/batch.py``): shared among ``jobs`` worker processes, one batch of at most
     :data:`BATCH_MAX` runs each at a time, with the guarantees of the module
     docstring per worker; with ``jobs = 1`` one batch in this process. The same logs
-    and numbers as :func:`run_tasks`."""
+    and numbers as :func:`run_tasks`. A batch's runs share their worker: one that dies
+    (killed, out of memory) is a "crashed" result for each run of its batch."""
     from ffotsmc_cli.run.batch import split
 
     if jobs <= 1 or len(tasks) == 1 or "fork" not in mp.get_all_start_methods():

@@ -18,8 +18,9 @@ answers both from the trials already run, without running any:
 * the **ranking** at budget B, per seed, and the budget from which it no longer
   changes up to the last budget (*stable from*);
 * at the last budget, for each pair of controllers, in how many seeds the first
-  is ahead. With k seeds, a pair on which all seeds agree has a two-sided sign
-  test p = 2^(1 - k): 0.25 for 3 seeds, below 0.05 only from 6 seeds on. That is
+  is ahead, behind, or tied with the second (ties, and seeds where neither
+  scores, are dropped from the test). With k seeds, a pair on which all seeds
+  agree has a two-sided sign test p = 2^(1 - k): 0.25 for 3 seeds, below 0.05 only from 6 seeds on. That is
   the power argument for the number of seeds: three tuner seeds can show that an
   order is not yet settled, never that it is. A pair on which the seeds split is
   *unresolved* at that budget.
@@ -88,19 +89,27 @@ class BudgetTable:
             out = b
         return out
 
-    def ahead(self, a: str, b: str, budget: int | None = None) -> int:
-        """In how many seeds ``a`` ranks ahead of ``b`` at ``budget`` (default: the last)."""
+    def ahead(self, a: str, b: str, budget: int | None = None) -> tuple[int, int]:
+        """(seeds in which ``a`` scores lower than ``b``, seeds in which it scores higher)
+        at ``budget`` (default: the last); a seed in which they tie, or neither scores,
+        counts for neither; one that scores beats one that does not."""
         budget = self.budgets[-1] if budget is None else budget
-        n = 0
+        wins = losses = 0
         for s in self.seeds:
-            r = self.ranking(s, budget)
-            n += r.index(a) < r.index(b)
-        return n
+            x, y = self.score[(s, a, budget)], self.score[(s, b, budget)]
+            if x == y:
+                continue
+            if y is None or (x is not None and x < y):
+                wins += 1
+            else:
+                losses += 1
+        return wins, losses
 
-    def pairs(self) -> list[tuple[str, str, int]]:
-        """Every pair (a, b, seeds with a ahead), a before b in the median ranking."""
+    def pairs(self) -> list[tuple[str, str, int, int]]:
+        """Every pair (a, b, seeds with a ahead, seeds with b ahead), a before b in the
+        median ranking."""
         order = self.median_order()
-        return [(a, b, self.ahead(a, b)) for i, a in enumerate(order) for b in order[i + 1 :]]
+        return [(a, b, *self.ahead(a, b)) for i, a in enumerate(order) for b in order[i + 1 :]]
 
     def median_order(self, budget: int | None = None) -> list[str]:
         """Controllers by their median rank over the seeds at ``budget`` (default: the last)."""
@@ -114,33 +123,54 @@ class BudgetTable:
 
         return sorted(self.controllers, key=lambda c: (med(c), paper_rank(c)))
 
-    def sign_p(self, agree: int) -> float:
-        """Two-sided sign-test p of ``agree`` of the seeds one way (the rest the other)."""
-        k = len(self.seeds)
-        m = max(agree, k - agree)
+    @staticmethod
+    def sign_p(wins: int, losses: int) -> float:
+        """Two-sided sign-test p of ``wins`` seeds one way and ``losses`` the other (ties
+        dropped); 1 where no seed decides."""
+        k = wins + losses
+        if k == 0:
+            return 1.0
+        m = max(wins, losses)
         tail = sum(math.comb(k, i) for i in range(m, k + 1)) / 2**k
         return min(1.0, 2 * tail)
 
 
 def read_tunings(storages: Sequence[str]) -> dict[tuple[int, str], list[Trial]]:
-    """(seed, controller) -> its trials in order, from each storage (a SQLite file or an
-    Optuna URL) and every ``ffotsmc tune`` study in it. A storage is only read: a file
-    that does not exist is an error, never created."""
+    """(seed, controller) -> its trials in order, from each storage and every ``ffotsmc
+    tune`` study in it. A storage is an SQLite file (a path or a ``sqlite:///`` URL),
+    which is only read: one that does not exist is an error, never created, and
+    Optuna opens a private copy of it (opening a storage, Optuna adds the tables and
+    version rows it misses). Another Optuna URL (``postgresql://...``) is opened as
+    ``tune`` opens it."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="ffotsmc-tune-budget-") as tmp:
+        return _read_tunings(storages, Path(tmp))
+
+
+def _read_tunings(storages: Sequence[str], tmp: Path) -> dict[tuple[int, str], list[Trial]]:
+    import shutil
+
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     out: dict[tuple[int, str], list[Trial]] = {}
     where: dict[tuple[int, str], str] = {}
-    for storage in storages:
+    for n, storage in enumerate(storages):
         url = str(storage)
-        if "://" not in url:
-            p = Path(url)
+        if "://" not in url or url.startswith("sqlite:///"):
+            p = Path(url.removeprefix("sqlite:///")) if "://" in url else Path(url)
             if not p.is_file():
                 raise ConfigError(f"{url}: no such tuning storage (an SQLite file of `ffotsmc tune`)")
             problem = _sqlite_problem(p)
             if problem:
                 raise ConfigError(f"{url}: not an Optuna storage ({problem})")
-            url = f"sqlite:///{p.resolve()}"
+            copy = tmp / f"{n}.db"
+            try:
+                shutil.copyfile(p, copy)
+            except OSError as exc:
+                raise ConfigError(f"{url}: cannot read it ({exc.strerror or exc})") from None
+            url = f"sqlite:///{copy}"
         try:
             summaries = optuna.get_all_study_summaries(url)
         except Exception as exc:  # noqa: BLE001 - not an Optuna storage, or a damaged one
@@ -271,11 +301,12 @@ def render(table: BudgetTable, fmt: str = "markdown") -> str:
                     {
                         "ahead": a,
                         "behind": b,
-                        "seeds_ahead": n,
+                        "seeds_ahead": w,
+                        "seeds_behind": lo,
                         "seeds": len(table.seeds),
-                        "sign_p": table.sign_p(n),
+                        "sign_p": table.sign_p(w, lo),
                     }
-                    for a, b, n in table.pairs()
+                    for a, b, w, lo in table.pairs()
                 ],
             },
             indent=2,
@@ -306,17 +337,22 @@ def render(table: BudgetTable, fmt: str = "markdown") -> str:
     lines.append(
         f"Pairs at {last} trials, over {k} seed{'s' if k != 1 else ''} (median order; sign test, two-sided):"
     )
-    head = ["ahead", "behind", "seeds ahead", "p", "verdict"]
+    head = ["ahead", "behind", "seeds ahead / behind / tied", "p", "verdict"]
     lines.append(_row(head, md))
     if md:
         lines.append("|" + "---|" * len(head))
-    for a, b, n in table.pairs():
-        p = table.sign_p(n)
-        verdict = "resolved" if p < 0.05 else ("all seeds agree, p >= 0.05" if n in (0, k) else "unresolved")
-        lines.append(_row([a, b, f"{n} of {k}", f"{p:.3g}", verdict], md))
+    for a, b, w, lo in table.pairs():
+        p = table.sign_p(w, lo)
+        if p < 0.05:
+            verdict = "resolved"
+        elif w + lo and min(w, lo) == 0:
+            verdict = "the seeds agree, p >= 0.05"
+        else:
+            verdict = "unresolved"
+        lines.append(_row([a, b, f"{w} / {lo} / {k - w - lo}", f"{p:.3g}", verdict], md))
     lines.append("")
     lines.append(
-        f"With {k} seed{'s' if k != 1 else ''} the smallest possible p is {table.sign_p(k):.3g}; "
+        f"With {k} seed{'s' if k != 1 else ''} the smallest possible p is {table.sign_p(k, 0):.3g}; "
         f"{_seeds_needed()} seeds that all agree are the fewest that give p < 0.05."
     )
     return "\n".join(lines)
