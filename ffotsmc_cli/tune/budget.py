@@ -317,6 +317,22 @@ def render(table: BudgetTable, fmt: str = "markdown") -> str:
         "controller's best trial within the budget (lower is better; deg and mm as in the tables).",
         "",
     ]
+    last = table.budgets[-1]
+    lines.append(f"At {last} trials, each seed's score and rank, controllers in their median rank's order:")
+    head = ["controller", *(f"seed {s}" for s in table.seeds), "ranks"]
+    lines.append(_row(head, md))
+    if md:
+        lines.append("|" + "---|" * len(head))
+    for c in table.median_order():
+        ranks = [table.ranking(s, last).index(c) + 1 for s in table.seeds]
+        cells = [c, *(_num(table.score[(s, c, last)]) for s in table.seeds), ", ".join(map(str, ranks))]
+        lines.append(_row(cells, md))
+    lines.append(
+        "ranking stable from: "
+        + ", ".join(f"seed {s} {table.stable_from(s)} trials" for s in table.seeds)
+        + f" (of {last})"
+    )
+    lines.append("")
     for s in table.seeds:
         lines.append(f"Seed {s}:")
         head = ["budget", *table.controllers, "ranking (best first)"]
@@ -333,7 +349,6 @@ def render(table: BudgetTable, fmt: str = "markdown") -> str:
         lines.append(f"ranking stable from {table.stable_from(s)} trials (of {table.budgets[-1]})")
         lines.append("")
     k = len(table.seeds)
-    last = table.budgets[-1]
     lines.append(
         f"Pairs at {last} trials, over {k} seed{'s' if k != 1 else ''} (median order; sign test, two-sided):"
     )
