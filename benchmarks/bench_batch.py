@@ -10,8 +10,13 @@ aggregate real-time factor = N x duration / wall, and microseconds per
 simulation-tick = wall / (N x ticks):
 
 * bare ``Batch``: the same model, N simulations, two sub-steps per tick, with a
-  trivial compiled PD law over (N, 7) writing ``qfrc_applied`` between steps: the
-  engine's limit for this loop (no sensors, controller, check or log);
+  trivial compiled PD law over (N, 7) writing ``qfrc_applied`` between steps,
+  holding the start pose (no sensors, controller, check or log): the engine's
+  cost for arms held still;
+* the study's physics alone: the same N simulations (their own perturbed models
+  and starts) stepped with the torques their runs applied, read from their logs,
+  no controller: the engine's cost for this study's motion, which is more than
+  for arms held still (its friction rows are active while the joints move);
 * ``run_batch``: the N runs in one batch in this process (the rows' path of a
   sweep without kept logs: no per-tick records), loop wall as the runs report it,
   and start to end (set-up of the N sessions included);
@@ -154,6 +159,73 @@ def study_batch(spec: Path, threads: int) -> tuple[float, float, int]:
     return max(r.wall_s for r in out), total, len(out)
 
 
+def study_runs(spec: Path, folder: Path, log_ticks: bool) -> list:
+    """The sweep's N runs as ``BatchRun`` s, logs in ``folder``."""
+    from ffotsmc_cli.run.batch import BatchRun
+    from ffotsmc_cli.sweep import load_sweep
+
+    sweep = load_sweep(spec)
+    runs = []
+    for p in sweep.points():
+        exp, text = load_experiment(sweep.base, p.overrides)
+        for v in sweep.variants:
+            path = folder / f"{p.index}-{v}.mcap"
+            runs.append(BatchRun(exp, text, v, path, overwrite=True, log_ticks=log_ticks))
+    return runs
+
+
+def replay_physics(spec: Path, threads: int, tmp: Path) -> float:
+    """The engine's share of the same study: the N runs once with their logs (untimed),
+    then the same N simulations (each its own perturbed model and start, as the runs
+    had them) stepped in ``threads`` one-thread batches side by side with no
+    controller at all, each tick's joint torque read from its log (the torque the
+    drive applied: no external torque in this study). The same physics on the same
+    states, so its wall time is what the engine alone costs this study."""
+    import threading
+
+    import mujoco
+    from mujoco.batch import Batch
+
+    from ffotsmc_cli.logs import read_log
+    from ffotsmc_cli.run.batch import _arm_of, run_batch, split
+    from ffotsmc_cli.run.setup import prepare
+
+    runs = study_runs(spec, tmp, log_ticks=True)
+    done = run_batch(runs, threads=threads)
+    taus = [np.ascontiguousarray(read_log(r.log_path).data["tau"]) for r in done]
+    sessions = [prepare(r.exp, r.config_text, r.variant, log_path=tmp / f"replay-{i}.mcap", overwrite=True)
+                for i, r in enumerate(runs)]  # fmt: skip
+    arms = [_arm_of(s.plant) for s in sessions]
+    n, ticks, substeps = arms[0].n_joints, taus[0].shape[0], arms[0].substeps
+    vel = mujoco.mjtStage.mjSTAGE_VEL
+    walls = []
+
+    def part(ids: list[int]) -> None:
+        b = Batch(arms[ids[0]].model, len(ids), 1, persistent=True)
+        b.set_models([arms[i].model for i in ids])
+        for j, i in enumerate(ids):
+            mujoco.mj_getState(arms[i].model, arms[i].data, b.state[j], mujoco.mjtState.mjSTATE_INTEGRATION)
+        b.forward(None, vel)
+        qfrc = b.bind("qfrc_applied")
+        tau = np.stack([taus[i] for i in ids], axis=1)  # (ticks, nsim, n)
+        t0 = time.perf_counter()
+        for k in range(ticks):
+            qfrc[:, :n] = tau[k]
+            b.step(None, substeps, vel)
+        walls.append(time.perf_counter() - t0)
+        del qfrc, b
+
+    workers = [threading.Thread(target=part, args=(g,)) for g in split([ticks] * len(arms), threads)]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
+    for s in sessions:
+        s.finish("completed", "")
+        s.plant.close()
+    return max(walls)
+
+
 def study_sweep(spec: Path, tmp: Path, batch: int | None, jobs: int) -> tuple[float, int]:
     from ffotsmc_cli.sweep import load_sweep, run_sweep
 
@@ -190,6 +262,10 @@ def main() -> None:
         warm_up_for(exp)
         for th in (int(x) for x in a.threads.split(",")):
             rows.append((f"bare `Batch` + compiled PD, {th} thread(s)", bare_batch(nsim, th, ticks), nsim))
+            rows.append(
+                (f"the study's physics alone (logged torques replayed), {th} thread(s)",
+                 replay_physics(spec, th, tmp), nsim)
+            )  # fmt: skip
             loop, total, n = study_batch(spec, th)
             rows.append((f"`run_batch`, {th} thread(s): the loop", loop, n))
             rows.append((f"`run_batch`, {th} thread(s): set-up included", total, n))
