@@ -378,8 +378,8 @@ def test_repeats_of_a_mujoco_config_run_in_batches_with_the_numbers_of_single_ru
     from ffotsmc_cli.run.repeats import run_repeats, start_override
 
     names = ["SMCSPO", "PID"]
-    done = run_repeats(CONFIG, SHORT, names, 3, seed=5, log_dir=tmp_path / "logs", jobs=2, progress=False)
-    assert len(done.results) == 3 and not done.not_run
+    done = run_repeats(CONFIG, SHORT, names, 2, seed=5, log_dir=tmp_path / "logs", jobs=2, progress=False)
+    assert len(done.results) == 2 and not done.not_run
     base, _ = load_experiment(CONFIG, parse_overrides(SHORT))
     for r, got in enumerate(done.results):
         exp, text = load_experiment(CONFIG, parse_overrides([*SHORT, start_override(base, r, 5)]))

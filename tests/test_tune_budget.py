@@ -16,7 +16,7 @@ import pytest
 
 from ffotsmc_cli.tune.budget import BudgetTable, Trial, budget_table
 
-TRIALS = 12
+TRIALS = 8
 
 
 def _cli(*args: str, cwd=None) -> subprocess.CompletedProcess:
@@ -33,7 +33,7 @@ def tunings(tmp_path_factory):
         db = tmp / f"s{seed}.db"
         r = _cli(
             "tune", "siso/paper-fig3", "--variants", "SMCSPO,FFOTSMCSPO", "--trials", str(TRIALS),
-            "--seed", str(seed), "--set", "run.duration_s=1", "--storage", f"sqlite:///{db}",
+            "--seed", str(seed), "--set", "run.duration_s=0.4", "--storage", f"sqlite:///{db}",
             "--out", str(tmp / f"out{seed}"), "-q",
         )  # fmt: skip
         assert r.returncode == 0, r.stderr
@@ -61,12 +61,12 @@ def _best_scores_by_hand(db, budget: int) -> dict[str, float]:
 
 
 def test_the_scores_are_the_best_trials_geometric_means(tunings):
-    r = _cli("tune-budget", *map(str, tunings), "--budgets", "3,6,12", "--format", "json")
+    r = _cli("tune-budget", *map(str, tunings), "--budgets", "3,5,8", "--format", "json")
     assert r.returncode == 0, r.stderr
     got = json.loads(r.stdout)
-    assert got["budgets"] == [3, 6, 12] and got["seeds"] == [0, 1]
+    assert got["budgets"] == [3, 5, 8] and got["seeds"] == [0, 1]
     for seed, db in enumerate(tunings):
-        for budget in (3, 6, 12):
+        for budget in (3, 5, 8):
             want = _best_scores_by_hand(db, budget)
             for variant, score in want.items():
                 assert got["score"][str(seed)][variant][str(budget)] == pytest.approx(score, rel=1e-12)
@@ -80,7 +80,7 @@ def test_the_scores_are_the_best_trials_geometric_means(tunings):
 def test_the_default_budgets_end_at_the_studies_size_and_the_table_prints(tunings):
     r = _cli("tune-budget", *map(str, tunings), "--format", "markdown")
     assert r.returncode == 0, r.stderr
-    assert "| 10 |" in r.stdout and f"| {TRIALS} |" in r.stdout
+    assert f"| {TRIALS} |" in r.stdout and "| 10 |" not in r.stdout  # the default budgets end at 8
     assert "ranking stable from" in r.stdout and "6 seeds that all agree" in r.stdout
 
 

@@ -10,7 +10,8 @@ the rendered page)::
 The first names the command that printed the table and how it is checked:
 
 * ``check: run``: the command is run (from the repository's root, with
-  ``--log-dir`` added so that its logs go elsewhere, and shell globs expanded) and
+  ``--log-dir`` added to a command that writes logs so that they go elsewhere, and
+  shell globs expanded) and
   the first table it prints must equal the README's, byte for byte. For tables
   whose runs fit a test's time;
 * ``check: PATH``: a sources file (``docs/sources/*.md``) holds the command's whole
@@ -103,13 +104,20 @@ def command_argv(command: str, root: Path) -> list[str]:
     return out
 
 
+#: Commands that write run logs, and so take ``--log-dir``; the others (``tune-budget``)
+#: only read.
+LOGGING_COMMANDS = ("run", "compare")
+
+
 def run_command(command: str, root: Path, log_dir: Path) -> tuple[str, float]:
     """(what the command prints on stdout, wall time), run from ``root`` with this
-    interpreter and ``--log-dir log_dir``; ReadmeError (with its stderr) if it fails."""
+    interpreter (and ``--log-dir log_dir`` for a command that writes logs);
+    ReadmeError (with its stderr) if it fails."""
     argv = command_argv(command, root)
+    logs = ["--log-dir", str(log_dir)] if argv and argv[0] in LOGGING_COMMANDS else []
     t = time.monotonic()
     proc = subprocess.run(
-        [sys.executable, "-m", "ffotsmc_cli.cli", *argv, "--log-dir", str(log_dir)],
+        [sys.executable, "-m", "ffotsmc_cli.cli", *argv, *logs],
         cwd=root,
         capture_output=True,
         text=True,
