@@ -138,9 +138,11 @@ def batch_refusal(exp: C.Experiment, view: Any = None) -> str | None:
 
 
 def default_threads(nsim: int) -> int:
-    """The batch's threads when none are asked for: one. On a 2-core machine shared with
-    other work, a second thread made every step slower at 5, 20 and 40 simulations
-    (``benchmarks/bench_batch.py`` measures both); on an idle machine ask for more."""
+    """The threads when none are asked for: one. The studies share the cores among worker
+    processes instead (sweep, tune, compare: one batch on one thread per worker); a
+    caller with the machine to itself asks for one per core, and gets that many
+    batches side by side (``benchmarks/bench_batch.py``: 151x on two threads against
+    82x on one, for the assembly task)."""
     return 1
 
 
