@@ -64,8 +64,9 @@ def siso_logs(tmp_path_factory) -> Path:
 
 
 def test_the_readme_siso_tables_are_what_the_tool_prints_now(siso_logs):
-    """Every ``check: run`` table (the SISO case, its tuned configs) regenerated, byte for byte."""
-    assert len(list(siso_logs.glob("*/*.mcap"))) == 14
+    """Every ``check: run`` table (the SISO case, its tuned configs, the iiwa's tuned configs on
+    MuJoCo) regenerated, byte for byte: seven runs each."""
+    assert len(list(siso_logs.glob("*/*.mcap"))) == 21
 
 
 def test_a_changed_cell_is_found(tmp_path):
