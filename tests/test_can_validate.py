@@ -120,6 +120,9 @@ def test_canrc_and_can_environment_fill_in_the_bus(tmp_path: Path) -> None:
     (home / ".canrc").write_text("[default]\ninterface = virtual\nchannel = from-canrc\n")
     path = write_config(tmp_path, _without_bus(can_config(duration_s=0.2)))
     env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
+    # The compiled kernels' cache stays where it is (it is found through HOME otherwise,
+    # and a new HOME would compile every kernel again): this is about ~/.canrc.
+    env.setdefault("XDG_CACHE_HOME", str(Path.home() / ".cache"))
     env["HOME"] = str(home)
     proc = _cli("run", str(path), "--log", str(tmp_path / "r.mcap"), "-q", env=env)
     assert proc.returncode == 0, proc.stderr

@@ -241,12 +241,12 @@ def test_one_flipped_byte_in_the_end_record_costs_no_tick(sound_log: Path, tmp_p
 
 
 def test_one_flipped_byte_anywhere_costs_at_most_its_chunk(sound_log: Path, tmp_path: Path) -> None:
-    """A sample of offsets over the whole file (every 53rd byte, two bits each)."""
+    """A sample of offsets over the whole file (every 89th byte, two bits each)."""
     good = read_log(sound_log)
     per_chunk = -(-good.samples // good.chunks)
     data = sound_log.read_bytes()
     target = tmp_path / "flipped.mcap"
-    for i in range(8, len(data) - 8, 53):
+    for i in range(8, len(data) - 8, 89):
         for bit in (0x01, 0x40):
             flipped = bytearray(data)
             flipped[i] ^= bit

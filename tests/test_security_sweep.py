@@ -329,7 +329,7 @@ def test_no_worker_is_given_up_and_sigint_acts_at_once(
 ) -> None:
     # The bound shortened (waits.py), so that giving up is seen without waiting 45 s
     # twice; the SIGINT below comes well before it.
-    monkeypatch.setenv("FFOTSMC_LOST_AFTER_S", "12")
+    monkeypatch.setenv("FFOTSMC_LOST_AFTER_S", "8")
     address, _ = scheduler
     spec = sweep_file(tmp_path, samples=1, variants='["SMCSPO"]')
     # SIGINT while waiting for a worker that never comes: stops, as it does locally

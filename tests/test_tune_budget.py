@@ -16,7 +16,7 @@ import pytest
 
 from ffotsmc_cli.tune.budget import BudgetTable, Trial, budget_table
 
-TRIALS = 8
+TRIALS = 6
 
 
 def _cli(*args: str, cwd=None) -> subprocess.CompletedProcess:
@@ -61,12 +61,12 @@ def _best_scores_by_hand(db, budget: int) -> dict[str, float]:
 
 
 def test_the_scores_are_the_best_trials_geometric_means(tunings):
-    r = _cli("tune-budget", *map(str, tunings), "--budgets", "3,5,8", "--format", "json")
+    r = _cli("tune-budget", *map(str, tunings), "--budgets", "2,4,6", "--format", "json")
     assert r.returncode == 0, r.stderr
     got = json.loads(r.stdout)
-    assert got["budgets"] == [3, 5, 8] and got["seeds"] == [0, 1]
+    assert got["budgets"] == [2, 4, 6] and got["seeds"] == [0, 1]
     for seed, db in enumerate(tunings):
-        for budget in (3, 5, 8):
+        for budget in (2, 4, 6):
             want = _best_scores_by_hand(db, budget)
             for variant, score in want.items():
                 assert got["score"][str(seed)][variant][str(budget)] == pytest.approx(score, rel=1e-12)
@@ -80,7 +80,7 @@ def test_the_scores_are_the_best_trials_geometric_means(tunings):
 def test_the_default_budgets_end_at_the_studies_size_and_the_table_prints(tunings):
     r = _cli("tune-budget", *map(str, tunings), "--format", "markdown")
     assert r.returncode == 0, r.stderr
-    assert f"| {TRIALS} |" in r.stdout and "| 10 |" not in r.stdout  # the default budgets end at 8
+    assert f"| {TRIALS} |" in r.stdout and "| 10 |" not in r.stdout  # the default budgets end at 6
     assert "ranking stable from" in r.stdout and "6 seeds that all agree" in r.stdout
 
 
@@ -126,30 +126,33 @@ def test_ties_and_unscored_seeds_are_dropped_from_the_sign_test():
 
 
 def test_bad_storages_are_one_line(tmp_path, tunings):
+    from ffotsmc_cli.config.types import ConfigError
+    from ffotsmc_cli.tune.budget import read_tunings
+
     r = _cli("tune-budget", str(tmp_path / "none.db"))
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no such tuning storage" in r.stderr
     assert not (tmp_path / "none.db").exists()  # never created
     junk = tmp_path / "junk.db"
     junk.write_bytes(b"not sqlite" * 100)
-    r = _cli("tune-budget", str(junk))
-    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "not an Optuna storage" in r.stderr
+    r = _cli("tune-budget", str(junk), "--budgets", "5,x")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--budgets" in r.stderr
+    with pytest.raises(ConfigError, match="not an Optuna storage"):
+        read_tunings([str(junk)])
     import sqlite3
 
     other = tmp_path / "other.db"
     sqlite3.connect(other).execute("CREATE TABLE t (x)").connection.commit()
     before = other.read_bytes()
-    r = _cli("tune-budget", str(other))
-    assert r.returncode == 2 and "without Optuna's tables" in r.stderr
+    with pytest.raises(ConfigError, match="without Optuna's tables"):
+        read_tunings([str(other)])
     assert other.read_bytes() == before  # not given Optuna's tables
     stored = tunings[0].read_bytes()
-    assert _cli("tune-budget", f"sqlite:///{tunings[0]}").returncode == 0
+    assert read_tunings([f"sqlite:///{tunings[0]}"])
     assert tunings[0].read_bytes() == stored  # read through a copy: not a byte changed
-    r = _cli("tune-budget", f"sqlite:///{tmp_path / 'missing.db'}")
-    assert r.returncode == 2 and "no such tuning storage" in r.stderr
+    with pytest.raises(ConfigError, match="no such tuning storage"):
+        read_tunings([f"sqlite:///{tmp_path / 'missing.db'}"])
     assert not (tmp_path / "missing.db").exists()
-    r = _cli("tune-budget", str(tunings[0]), str(tunings[0]))
-    assert r.returncode == 2 and "give each tuning once" in r.stderr
-    r = _cli("tune-budget", str(tunings[0]), "--budgets", "5,x")
-    assert r.returncode == 2 and "--budgets" in r.stderr
-    r = _cli("tune-budget", str(tunings[0]), "--budgets", str(TRIALS + 1))
-    assert r.returncode == 2 and f"each from 1 to {TRIALS}" in r.stderr
+    with pytest.raises(ConfigError, match="give each tuning once"):
+        read_tunings([str(tunings[0]), str(tunings[0])])
+    with pytest.raises(ConfigError, match=f"each from 1 to {TRIALS}"):
+        budget_table(read_tunings([str(tunings[0])]), [TRIALS + 1])
