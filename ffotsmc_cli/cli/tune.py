@@ -8,7 +8,15 @@ from typing import Any
 
 import typer
 
-from ffotsmc_cli.cli.common import EXIT_INTERRUPTED, EXIT_RUN_FAILED, SET_HELP, check_scheduler, fail
+from ffotsmc_cli.cli.common import (
+    EXIT_INTERRUPTED,
+    EXIT_RUN_FAILED,
+    SET_HELP,
+    check_out,
+    check_scheduler,
+    fail,
+    write_out,
+)
 from ffotsmc_cli.files import folder_problem
 
 
@@ -353,9 +361,8 @@ def tune_budget(
         if not wanted or len(wanted) > 1000:
             raise fail("--budgets: give 1 to 1000 trial counts")
     if out is not None:
-        problem = folder_problem(out.parent) or (
-            f"{out} exists (use --force to replace it)" if out.exists() and not force else None
-        )
+        check_out(out, "--out", force)
+        problem = folder_problem(out.parent)
         if problem:
             raise fail(f"--out: {problem}")
     try:
@@ -365,7 +372,7 @@ def tune_budget(
     typer.echo(text)
     if out is not None:
         try:
-            out.write_text(text + "\n")
+            write_out(out, text + "\n", "--out", force)
         except OSError as exc:
             raise fail(f"--out: cannot write {out}: {exc}") from None
 

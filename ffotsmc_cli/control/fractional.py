@@ -134,12 +134,7 @@ def gl_term(gl: GLState, p: int, c: int, f: float, start: bool) -> float:
     """D^q f on channel ``c`` now, eq. (35): h^-q f(t_n) + the past part, with the
     newest sample stored at row ``p`` (Caputo-shifted on a Caputo channel; at the
     first step, ``start``, f(0) is taken as the origin)."""
-    if gl.caputo[c] != 0:
-        if start:
-            gl.f0[c] = f
-        f = f - gl.f0[c]
-    gl.buf[p, c] = f
-    return gl.scale[c] * f + gl_past(gl, p, c)
+    return gl_term_past(gl, p, c, f, start, gl_past(gl, p, c))  # the past: rows before p only
 
 
 @kernel

@@ -74,7 +74,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 from numba.typed import List
@@ -84,7 +84,7 @@ from ffotsmc_cli.analysis.mae import mae_deg_mm, peak_deg_mm
 from ffotsmc_cli.control.base import plain
 from ffotsmc_cli.jit import kernel
 from ffotsmc_cli.linalg import matvec
-from ffotsmc_cli.plants.arm_model import DriveState, SensorState
+from ffotsmc_cli.plants.arm_model import CompiledArm, DriveState
 from ffotsmc_cli.run.lockstep import (
     CheckState,
     PerturbationState,
@@ -260,14 +260,6 @@ def _add_item(items: Any, item: Any) -> None:
     items.append(item)
 
 
-class SimpleArm(NamedTuple):
-    """The sensors and drive of an arm for the compiled tick (``CompiledArm`` without
-    the engine's step, which is the batch's)."""
-
-    sensors: SensorState
-    drive: DriveState
-
-
 # --- one simulation of the batch ----------------------------------------------------------
 
 
@@ -324,8 +316,8 @@ class _Sim:
         if pert is None:
             return None
         self._pert = plain(pert)
-        arm = self.arm
-        return (SimpleArm(arm.sensor_state(), DriveState(arm._hi, arm.joint_torque)), state)
+        arm = self.arm  # the arm's own compiled part, which an external torque turns off
+        return (CompiledArm(arm.sensor_state(), DriveState(arm._hi, arm.joint_torque), arm._advance), state)
 
     # The engine's side of the period.
 
@@ -523,12 +515,7 @@ def run_batch(
         flag = stop if stop is not None else StopFlag()
         with flag if stop is None else contextlib.nullcontext(), np.errstate(over="ignore", invalid="ignore"):
             for group in groups.values():
-                try:
-                    _run_group([sim for _, sim in group], threads, flag)
-                except Exception as exc:  # noqa: BLE001 - the batch itself failed: its runs crashed
-                    for _, sim in group:
-                        if sim.status is None and sim.error is None:
-                            sim.error = exc
+                _run_group([sim for _, sim in group], threads, flag)
     finally:
         # Every session is closed with how it ended, whatever ended this call.
         for i, sim in sims:
@@ -603,7 +590,7 @@ def _run_group(sims: list[_Sim], threads: int | None, stop: StopFlag) -> None:
         try:  # numpy's error state is per thread: as the calling thread's (run_batch)
             with np.errstate(over="ignore", invalid="ignore"):
                 _run_batch([sims[i] for i in parts[g]], stop, f", one of {len(parts)} batches side by side")
-        except BaseException as exc:  # noqa: BLE001 - reported below, per batch
+        except BaseException as exc:  # noqa: BLE001 - raised again below, in the calling thread
             errors[g] = exc
 
     workers = [threading.Thread(target=run, args=(g,), name=f"ffotsmc-batch-{g}") for g in range(len(parts))]
@@ -619,18 +606,24 @@ def _run_group(sims: list[_Sim], threads: int | None, stop: StopFlag) -> None:
         for w in workers:
             w.join()
         raise
-    for g, exc in enumerate(errors):
-        if exc is None:
-            continue
-        if not isinstance(exc, Exception):
-            raise exc
-        for i in parts[g]:  # that batch itself failed: its runs crashed, the others stand
-            if sims[i].status is None and sims[i].error is None:
-                sims[i].error = exc
+    raised = next((exc for exc in errors if exc is not None), None)
+    if raised is not None:  # a KeyboardInterrupt or the like (_run_batch keeps the rest)
+        raise raised
 
 
 def _run_batch(sims: list[_Sim], stop: StopFlag, note: str) -> None:
-    """One ``Batch`` of one thread for ``sims``, stepped until each has ended."""
+    """One ``Batch`` of one thread for ``sims``, stepped until each has ended. An
+    exception of the batch itself (not of one simulation's tick, which ends that one)
+    ends those not yet ended as "crashed"; the batches beside it go on."""
+    try:
+        _step_batch(sims, stop, note)
+    except Exception as exc:  # noqa: BLE001 - the batch itself failed: its runs crashed
+        for s in sims:
+            if s.status is None and s.error is None:
+                s.error = exc
+
+
+def _step_batch(sims: list[_Sim], stop: StopFlag, note: str) -> None:
     import mujoco
     from mujoco.batch import Batch
 
@@ -651,25 +644,28 @@ def _run_batch(sims: list[_Sim], stop: StopFlag, note: str) -> None:
     for i, s in enumerate(sims):
         s.bind(i, qpos, xpos, xmat)
     try:
-        _step_group(sims, batch, qfrc, arms[0].substeps, stop)
+        _step_group(sims, batch, (qpos, xpos, xmat, qfrc), arms[0].substeps, stop)
     finally:
         for s in sims:
             s.unbind()
         del qpos, qfrc, xpos, xmat, batch
 
 
-def _step_group(sims: list[_Sim], batch: Any, qfrc: np.ndarray, substeps: int, stop: StopFlag) -> None:
+def _step_group(
+    sims: list[_Sim], batch: Any, arrays: tuple[np.ndarray, ...], substeps: int, stop: StopFlag
+) -> None:
     """Tick after tick until every simulation of the batch has ended (module docstring).
-    The compiled simulations tick in one kernel call per state type (:func:`_ticks`),
-    the others one after the other through their Python methods; each simulation's own
-    steps keep the single run's order (tick, record, engine)."""
+    ``arrays``: the batch's bound qpos, xpos, xmat and qfrc_applied. The compiled
+    simulations tick in one kernel call per state type (:func:`_ticks`), the others
+    one after the other through their Python methods; each simulation's own steps
+    keep the single run's order (tick, record, engine)."""
     import mujoco
     import numba
     from mujoco.batch import SimulationError
 
     vel = mujoco.mjtStage.mjSTAGE_VEL  # the period ends with mj_step1's stages
     nsim = len(sims)
-    qpos, xpos, xmat = batch.bind("qpos"), batch.bind("xpos"), batch.bind("xmat")
+    qpos, xpos, xmat, qfrc = arrays
     kinds: dict[Any, Any] = {}
     for i, s in enumerate(sims):
         if s.compiled is not None:

@@ -255,12 +255,18 @@ def _in_batch(tasks: list[tuple], threads: int | None) -> Comparison:
             res = _failed(exp, v, path, "crashed", f"{type(res).__name__}: {res}")
         out.results.append(res)
     out.stopped_by = stop.requested
-    model = next((r for r in out.results if r.joint_names), None)  # as _parallel does
-    for r in out.results:
+    _like_siblings(out.results)
+    return out
+
+
+def _like_siblings(results: list[RunResult]) -> None:
+    """A run that never started or whose worker died never said what its plant is: the
+    same as its siblings' (joint names, revolute joints, planned samples)."""
+    model = next((r for r in results if r.joint_names), None)
+    for r in results:
         if model is not None and not r.joint_names:
             r.joint_names, r.revolute = model.joint_names, model.revolute
             r.planned_samples = model.planned_samples
-    return out
 
 
 def _claim_folder(parent: Path, name: str) -> Path:
@@ -401,10 +407,5 @@ def _parallel(
                     proc.kill()
     update(len(done), [])
     out.results = [done[i] for i in range(len(tasks)) if i in done]
-    # A worker that died never said what its plant is: the same as its siblings'.
-    model = next((r for r in out.results if r.joint_names), None)
-    for r in out.results:
-        if model is not None and not r.joint_names:
-            r.joint_names, r.revolute = model.joint_names, model.revolute
-            r.planned_samples = model.planned_samples
+    _like_siblings(out.results)
     return out

@@ -231,12 +231,11 @@ def _run_task_batch(unit: TaskBatch) -> list[dict[str, Any]]:
             if isinstance(res, ConfigError):
                 rows[i] |= {"status": "failed", "reason": f"config: {res}"}
                 continue
-            if not isinstance(res, BaseException):
-                extra = _metric_fields(t.metrics, res.status, res.metrics)
             if isinstance(res, BaseException):
                 rows[i] |= {"status": "crashed", "reason": f"{type(res).__name__}: {res}"}
             else:
-                rows[i] |= extra | _result_fields(res, Path(run.log_path) if t.log_dir is not None else None)
+                kept = Path(run.log_path) if t.log_dir is not None else None
+                rows[i] |= _metric_fields(t.metrics, res.status, res.metrics) | _result_fields(res, kept)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return rows

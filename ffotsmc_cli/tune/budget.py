@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ffotsmc_cli.analysis.stats import median
 from ffotsmc_cli.config.types import ConfigError
 from ffotsmc_cli.control.controller import paper_rank
 
@@ -114,14 +115,9 @@ class BudgetTable:
     def median_order(self, budget: int | None = None) -> list[str]:
         """Controllers by their median rank over the seeds at ``budget`` (default: the last)."""
         budget = self.budgets[-1] if budget is None else budget
-        ranks = {c: sorted(self.ranking(s, budget).index(c) for s in self.seeds) for c in self.controllers}
-
-        def med(c: str) -> float:
-            r = ranks[c]
-            k = len(r)
-            return r[k // 2] if k % 2 else (r[k // 2 - 1] + r[k // 2]) / 2
-
-        return sorted(self.controllers, key=lambda c: (med(c), paper_rank(c)))
+        rankings = [self.ranking(s, budget) for s in self.seeds]
+        rank = {c: median(r.index(c) for r in rankings) for c in self.controllers}
+        return sorted(self.controllers, key=lambda c: (rank[c], paper_rank(c)))
 
     @staticmethod
     def sign_p(wins: int, losses: int) -> float:
