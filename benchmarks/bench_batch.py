@@ -140,18 +140,11 @@ def bare_batch(nsim: int, threads: int, ticks: int) -> float:
 
 def study_batch(spec: Path, threads: int) -> tuple[float, float, int]:
     """The sweep's N runs in one batch here: (loop wall, start-to-end wall, N)."""
-    from ffotsmc_cli.run.batch import BatchRun, run_batch
-    from ffotsmc_cli.sweep import load_sweep
+    from ffotsmc_cli.run.batch import run_batch
 
-    sweep = load_sweep(spec)
     t0 = time.perf_counter()
-    runs = []
     with tempfile.TemporaryDirectory() as tmp:
-        for p in sweep.points():
-            exp, text = load_experiment(sweep.base, p.overrides)
-            for v in sweep.variants:
-                runs.append(BatchRun(exp, text, v, Path(tmp) / f"{p.index}-{v}.mcap", log_ticks=False))
-        out = run_batch(runs, threads=threads)
+        out = run_batch(study_runs(spec, Path(tmp), log_ticks=False), threads=threads)
     total = time.perf_counter() - t0
     bad = [r for r in out if isinstance(r, BaseException) or r.status != "completed"]
     if bad:

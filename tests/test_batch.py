@@ -26,6 +26,7 @@ from ffotsmc_cli.config.overrides import parse_overrides
 from ffotsmc_cli.logs import read_log
 from ffotsmc_cli.run import run_experiment
 from ffotsmc_cli.run.batch import BatchRun, run_batch
+from test_sweep import rows as _rows  # the sweep tests' rows, less what differs between runs
 
 CONFIG = ROOT / "configs" / "sim-iiwa-mujoco" / "assembly.toml"
 SHORT = ["run.duration_s=0.3"]
@@ -180,18 +181,6 @@ high = 1.5
 """
     )
     return load_sweep(p)
-
-
-def _rows(path) -> list[dict]:
-    import sqlite3
-
-    volatile = {"wall_s", "log_path", "worker", "attempts", "finished_utc"}
-    db = sqlite3.connect(path)
-    cur = db.execute("SELECT * FROM runs ORDER BY point, variant")
-    names = [d[0] for d in cur.description]
-    out = [{k: v for k, v in zip(names, r, strict=True) if k not in volatile} for r in cur]
-    db.close()
-    return out
 
 
 def test_a_mujoco_sweep_in_batches_writes_the_rows_of_single_runs(tmp_path):
