@@ -19,11 +19,13 @@ import time
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from conftest import ROOT
 from ffotsmc_cli.config import load_experiment
 from ffotsmc_cli.config.overrides import parse_overrides
 from ffotsmc_cli.logs import read_log
+from ffotsmc_cli.logs.schema import TICK_TOPIC
 from ffotsmc_cli.run import run_experiment
 from ffotsmc_cli.run.batch import BatchRun, run_batch
 from test_sweep import rows as _rows  # the sweep tests' rows, less what differs between runs
@@ -74,10 +76,28 @@ def _same_run(single, single_log, batched, batched_log) -> None:
         if name != "compute_s":
             np.testing.assert_array_equal(a.data[name], b.data[name], err_msg=name)
     assert a.end["status"] == b.end["status"]
+    assert _other_topics(single_log) == _other_topics(batched_log)
+
+
+def _other_topics(path) -> list[tuple]:  # noqa: ANN001
+    """Every message of the log but the ticks' (whose compute time differs), in file order:
+    the joint states and the Foxglove topics, with their times and bytes."""
+    with open(path, "rb") as f:
+        return [
+            (ch.topic, m.sequence, m.log_time, m.publish_time, m.data)
+            for _, ch, m in make_reader(f).iter_messages(log_time_order=False)
+            if ch.topic != TICK_TOPIC
+        ]
+
+
+@pytest.fixture
+def one_start_time(monkeypatch):  # noqa: ANN001, ANN201
+    """Every run starts at the same wall time, so that the logs' times and stamps agree."""
+    monkeypatch.setattr(time, "time_ns", lambda: 1_766_000_000_000_000_000)
 
 
 @pytest.mark.parametrize("threads", [1, 2])
-def test_every_simulation_of_a_batch_is_the_single_run_to_the_bit(threads, tmp_path):
+def test_every_simulation_of_a_batch_is_the_single_run_to_the_bit(threads, tmp_path, one_start_time):
     points = [_point(v, sets) for v, sets in POINTS]
     singles = [
         run_experiment(exp, text, variant=v, log_path=tmp_path / f"s{i}.mcap", progress=False)
@@ -91,7 +111,7 @@ def test_every_simulation_of_a_batch_is_the_single_run_to_the_bit(threads, tmp_p
         _same_run(s, tmp_path / f"s{i}.mcap", b, tmp_path / f"b{i}.mcap")
 
 
-def test_a_batch_of_one_is_the_single_run(tmp_path):
+def test_a_batch_of_one_is_the_single_run(tmp_path, one_start_time):
     exp, text, v = _point("ADRC", PERTURBED)
     single = run_experiment(exp, text, variant=v, log_path=tmp_path / "s.mcap", progress=False)
     (batched,) = run_batch([BatchRun(exp, text, v, tmp_path / "b.mcap")], threads=1)
@@ -109,7 +129,7 @@ def test_a_run_that_cannot_start_is_its_own_failure(tmp_path):
 
 
 @pytest.mark.parametrize("jobs", [1, 2])
-def test_compare_of_a_mujoco_config_runs_batches_with_the_per_run_logs(jobs, tmp_path):
+def test_compare_of_a_mujoco_config_runs_batches_with_the_per_run_logs(jobs, tmp_path, one_start_time):
     """``compare`` of a MuJoCo config runs its variants in batches by default: with one
     job one batch in this process, with two the variants shared between two worker
     processes, one batch each. Each variant's log holds what the per-run path

@@ -117,3 +117,56 @@ def test_the_file_size_limit_is_an_oserror_in_a_real_process(tmp_path: Path) -> 
     log = read_log(path)
     assert log.truncated and log.samples > 0 and path.stat().st_size <= 60_000
     assert np.array_equal(log.data["k"], np.arange(log.samples))
+
+
+def _note(w: LogWriter) -> None:
+    """A message of a topic of its own, at the last tick's time."""
+    cid = w.add_channel("/note", "note", "", schema_encoding="jsonschema", message_encoding="json")
+    w.write_raw(cid, w.last_time_ns, b"{}")
+
+
+@pytest.mark.parametrize("chunk_size", [4096, 256 * 1024])
+def test_blocks_of_rows_are_the_file_of_rows_one_by_one(tmp_path: Path, chunk_size: int) -> None:
+    """``write_rows`` (a lock-step batch's path) writes the same bytes as ``write_row`` per
+    tick: records, chunk boundaries, message indexes, summary; with an end effector,
+    slices of every length from one tick to more than a chunk, and a message of
+    another topic between them."""
+    rng = np.random.default_rng(3)
+    h, ticks = 0.002, 1500
+    paths = [tmp_path / "one.mcap", tmp_path / "blocks.mcap"]
+    writers = [
+        LogWriter(p, n_joints=3, with_ee=True, metadata={"name": "w"}, config_text="x = 1\n",
+                  start_time_ns=1_700_000_000_123_456_789, chunk_size=chunk_size)
+        for p in paths
+    ]  # fmt: skip
+    rows = rng.standard_normal((ticks, writers[0].row_size))
+    compute = rng.uniform(1e-6, 1e-4, ticks)
+    for k in range(ticks):
+        writers[0].write_row(k, k * h, rows[k], h, float(compute[k]), 0.0, False)
+        if k == 700:
+            _note(writers[0])
+    k = 0
+    for size in [1, 2, 47, 48, 49, 3, 300, 250, 1, 900]:
+        stop = min(ticks, k + size)
+        if k <= 700 < stop:  # the other topic's message after tick 700, as above
+            writers[1].write_rows(k, rows[k:701], h, compute[k:701])
+            _note(writers[1])
+            k = 701
+        writers[1].write_rows(k, rows[k:stop], h, compute[k:stop])
+        k = stop
+    assert k == ticks
+    for w in writers:
+        w.finish("completed")
+    assert paths[0].read_bytes() == paths[1].read_bytes()
+    log = read_log(paths[1])
+    assert log.samples == ticks and not log.damaged
+    np.testing.assert_array_equal(log.data["compute_s"], compute)
+
+
+def test_rows_of_the_wrong_shape_are_refused(tmp_path: Path) -> None:
+    w = _writer(tmp_path / "w.mcap")
+    with pytest.raises(ValueError, match="tick rows"):
+        w.write_rows(0, np.zeros((4, w.row_size + 1)), 0.002, np.zeros(4))
+    with pytest.raises(ValueError, match="tick rows"):
+        w.write_rows(0, np.zeros((4, w.row_size)), 0.002, np.zeros(3))
+    w.finish("completed")

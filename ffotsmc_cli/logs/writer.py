@@ -28,9 +28,11 @@ Decisions
   (a file killed in it names no topics). Its cost per tick is what fails the
   rule: it builds a ``Message`` record object and serialises it field by field
   into a ``BytesIO`` per ``add_message``, two messages per tick, where this writer
-  stores the tick's row and numbers (a copy and a list append) and writes a whole
-  chunk's tick records at once, column by column into a packed numpy record
-  array that spells both MCAP message records. ``benchmarks/bench_log.py``
+  stores the tick's row and numbers (a copy and seven element stores) and fills
+  the records of 48 ticks at once, in one compiled call (:func:`_fill_ticks`),
+  into a packed numpy record array that spells both MCAP message records; a
+  lock-step batch hands it whole blocks of rows (:meth:`LogWriter.write_rows`,
+  the same bytes). ``benchmarks/bench_log.py``
   measures both (the numbers are in its output and in ``docs/viewing.md``).
   Every record other than the messages (header, schemas, chunks, indexes,
   summary, footer) is serialised by the ``mcap.records`` classes, so the file
@@ -47,6 +49,7 @@ import json
 import math
 import os
 import struct
+import sys
 import zlib
 from collections.abc import Sequence
 from pathlib import Path
@@ -56,6 +59,7 @@ import lz4.frame
 import numpy as np
 from numpy.typing import NDArray
 
+from ffotsmc_cli.jit import kernel, warm_up_with
 from ffotsmc_cli.logs.integrity import META_RUN_COPY, seal
 from ffotsmc_cli.logs.schema import (
     CDR_LE_HEADER,
@@ -178,6 +182,95 @@ def _tick_dtype(n: int, row_size: int, js: JointStateEncoder) -> np.dtype:
     )  # fmt: skip
 
 
+#: The fields of a tick's records that change from tick to tick, in the order of the
+#: byte offsets :func:`_fill_ticks` takes (the rest is constant, filled once).
+_TICK_FIELDS = (
+    "seq", "lt", "pt", "k", "t", "row", "period", "compute", "age", "overrun",
+    "seq2", "lt2", "pt2", "sec", "nsec", "pos", "vel", "eff",
+)  # fmt: skip
+
+
+@kernel
+def _fill_ticks(
+    out: np.ndarray,
+    c: int,
+    ints: np.ndarray,
+    ib: np.ndarray,
+    fb: np.ndarray,
+    rb: np.ndarray,
+    at: np.ndarray,
+    n8: int,
+    tau: int,
+) -> None:
+    """The records of ``c`` stored ticks into the first ``c`` rows of ``out`` (the block of
+    :func:`_tick_dtype` records, as bytes), field by field at the byte offsets ``at``
+    of :data:`_TICK_FIELDS`. A stored tick is ``ints`` (k, log time ns, overrun) and,
+    as bytes, ``ib`` (the same), ``fb`` (t, period, compute, age as float64) and ``rb``
+    (its row: the joint signals of ``n8`` bytes each, then the end effector); ``tau``
+    is the byte offset of the torque's signal in the row. Copies of little-endian
+    bytes (the writer refuses a big-endian machine): ``seq`` is the low half of k,
+    ``sec`` and ``nsec`` the log time's division by 10^9, the joint state's position,
+    velocity and effort the row's x, xdot and tau."""
+    nb = rb.shape[1]
+    for i in range(c):
+        o, iv, fv, rv = out[i], ib[i], fb[i], rb[i]
+        o[at[0] : at[0] + 4] = iv[0:4]
+        o[at[1] : at[1] + 8] = iv[8:16]
+        o[at[2] : at[2] + 8] = iv[8:16]
+        o[at[3] : at[3] + 8] = iv[0:8]
+        o[at[4] : at[4] + 8] = fv[0:8]
+        o[at[5] : at[5] + nb] = rv
+        o[at[6] : at[6] + 8] = fv[8:16]
+        o[at[7] : at[7] + 8] = fv[16:24]
+        o[at[8] : at[8] + 8] = fv[24:32]
+        o[at[9]] = iv[16]
+        o[at[10] : at[10] + 4] = iv[0:4]
+        o[at[11] : at[11] + 8] = iv[8:16]
+        o[at[12] : at[12] + 8] = iv[8:16]
+        ts = ints[i, 1]
+        sec = ts // 1_000_000_000
+        nsec = ts - sec * 1_000_000_000
+        for b in range(4):
+            o[at[13] + b] = (sec >> (8 * b)) & 0xFF
+            o[at[14] + b] = (nsec >> (8 * b)) & 0xFF
+        o[at[15] : at[15] + n8] = rv[0:n8]
+        o[at[16] : at[16] + n8] = rv[n8 : 2 * n8]
+        o[at[17] : at[17] + n8] = rv[tau : tau + n8]
+
+
+@kernel
+def _stage_ticks(
+    rows_blk: np.ndarray,
+    ints: np.ndarray,
+    flts: np.ndarray,
+    i: int,
+    rows: np.ndarray,
+    compute: np.ndarray,
+    ts: np.ndarray,
+    frm: int,
+    m: int,
+    k0: int,
+    h: float,
+) -> None:
+    """Ticks ``k0 ... k0 + m - 1`` stored at ``i ...`` from ``rows[frm:]``, ``compute[frm:]``
+    and their log times ``ts[frm:]``, as ``LogWriter.write_row`` stores them: ``t = k * h``,
+    no overrun and no feedback age."""
+    for j in range(m):
+        k = k0 + j
+        rows_blk[i + j] = rows[frm + j]
+        ints[i + j, 0], ints[i + j, 1], ints[i + j, 2] = k, ts[frm + j], 0
+        flts[i + j, 0], flts[i + j, 1], flts[i + j, 2], flts[i + j, 3] = k * h, h, compute[frm + j], 0.0
+
+
+@warm_up_with
+def _warm_up() -> None:
+    ints, flts, rows = np.zeros((1, 3), np.int64), np.zeros((1, 4)), np.zeros((1, 3))
+    at = np.arange(0, 18 * 12, 12, dtype=np.int64)
+    u8 = np.uint8
+    _fill_ticks(np.zeros((1, 240), u8), 1, ints, ints.view(u8), flts.view(u8), rows.view(u8), at, 8, 16)
+    _stage_ticks(rows, ints, flts, 0, np.zeros((1, 3)), np.zeros(1), np.zeros(1, np.int64), 0, 1, 0, 0.002)
+
+
 class _ChunkedMcap:
     """A chunked, indexed MCAP file written for a 2 ms loop.
 
@@ -292,6 +385,19 @@ class _ChunkedMcap:
         self.index[channel_id] += (log_time, len(chunk))
         chunk += _MSG_HEAD.pack(0x05, 22 + len(data), channel_id, sequence, log_time, log_time)
         chunk += data
+        if len(chunk) + self.pending_bytes() >= self.chunk_size:
+            self.finish_chunk()
+
+    def add_group(
+        self, channel_ids: Sequence[int], log_time: int, sequence: int, data: Sequence[Any]
+    ) -> None:
+        """Append messages of one time, one per channel, as :meth:`add` does, the chunk
+        finished (if full) after the last."""
+        chunk, index, head = self.chunk, self.index, _MSG_HEAD.pack
+        for cid, payload in zip(channel_ids, data, strict=True):
+            index[cid] += (log_time, len(chunk))
+            chunk += head(0x05, 22 + len(payload), cid, sequence, log_time, log_time)
+            chunk += payload
         if len(chunk) + self.pending_bytes() >= self.chunk_size:
             self.finish_chunk()
 
@@ -443,6 +549,8 @@ class LogWriter:
         attachments: Sequence[tuple[str, str, bytes]] = (),
         controller_signals: Sequence[str] | dict[str, str] = DEFAULT_CONTROLLER_SIGNALS,
     ) -> None:
+        if sys.byteorder != "little":  # _fill_ticks copies native bytes into little-endian records
+            raise RuntimeError("the log writer needs a little-endian machine")
         self.path = Path(path)
         n = self.n = int(n_joints)
         self.with_ee = with_ee
@@ -490,9 +598,9 @@ class LogWriter:
         # Both messages of a tick have a fixed size and layout, so a tick is one record of
         # a packed numpy dtype that spells the two MCAP message records byte for byte
         # (_tick_dtype). The loop only stores the tick's row and numbers
-        # (write_row); the records of a chunk's ticks are filled column by column when
-        # the chunk is written (_flush_ticks), and every constant byte is in place from
-        # the start.
+        # (write_row, write_rows); the records of the stored ticks are filled field by
+        # field in one compiled call (_flush_ticks, _fill_ticks), and every constant
+        # byte is in place from the start.
         self._row_bytes = 8 * self.row_size
         self._tau_row = self.joint_signals.index("tau")
         self._block_dtype = _tick_dtype(n, self.row_size, self._js)
@@ -512,11 +620,19 @@ class LogWriter:
             blk[name] = np.frombuffer(CDR_LE_HEADER, dtype="V4")[0]
         blk["prefix"] = np.frombuffer(self._js.prefix, dtype=f"V{len(self._js.prefix)}")[0]
         blk["b1"] = blk["b2"] = np.frombuffer(self._js.between, dtype=f"V{len(self._js.between)}")[0]
-        self._rows_blk = np.empty((cap, self.row_size))
-        #: Per stored tick (k, log time ns, overrun) and (t, period, compute, feedback
-        #: age): list appends are the cheapest store a tick can make.
-        self._ints: list[tuple[int, int, int]] = []
-        self._flts: list[tuple[float, float, float, float]] = []
+        #: The stored ticks: row, (k, log time ns, overrun), (t, period, compute, feedback
+        #: age); and, for _fill_ticks, their bytes and the fields' byte offsets.
+        self._rows_blk = np.zeros((cap, self.row_size))
+        self._ints = np.zeros((cap, 3), dtype=np.int64)
+        self._flts = np.zeros((cap, 4))
+        self._int_rows, self._flt_rows = list(self._ints), list(self._flts)
+        u8 = np.uint8
+        self._bytes = (
+            blk.view(u8).reshape(cap, self._pair), self._ints, self._ints.view(u8), self._flts.view(u8),
+            self._rows_blk.view(u8),
+            np.array([self._block_dtype.fields[f][1] for f in _TICK_FIELDS], dtype=np.int64), 8 * n,
+            8 * n * self._tau_row,
+        )  # fmt: skip
         self._fill = 0
         self._idx_tick = m.index[self._cid]
         self._idx_js = m.index[self._js_cid]
@@ -582,8 +698,10 @@ class LogWriter:
                 f"a tick row has {self.row_size} float64 values, got shape {np.shape(row)}"
             ) from None
         ts = self._start_ns + round(t * 1e9) if log_time_ns is None else int(log_time_ns)
-        self._ints.append((k, ts, 1 if overrun else 0))
-        self._flts.append((t, period_s, compute_s, feedback_age_s))
+        r = self._int_rows[i]  # a row's own view: three element stores, cheaper than one of a tuple
+        r[0], r[1], r[2] = k, ts, 1 if overrun else 0
+        r = self._flt_rows[i]
+        r[0], r[1], r[2], r[3] = t, period_s, compute_s, feedback_age_s
         self._fill = i + 1
         self.samples += 1
         self._next_k = k + 1
@@ -594,31 +712,64 @@ class LogWriter:
         elif i + 1 == self._block.shape[0]:
             self._flush_ticks()
 
+    def write_rows(
+        self,
+        k0: int,
+        rows: NDArray[np.float64],
+        period_s: float,
+        compute_s: NDArray[np.float64],
+        log_times_ns: NDArray[np.int64] | None = None,
+    ) -> None:
+        """Append ticks ``k0``, ``k0 + 1``, ... from ``rows`` (one :attr:`row_size` row
+        each) with their ``compute_s``: the file :meth:`write_row` writes for those ticks
+        at ``t = k * period_s``, no overrun and no feedback age, byte for byte
+        (``tests/test_log_writer.py``), but a few numpy operations per slice of ticks
+        instead of a Python call per tick. A lock-step batch's path (``run/batch.py``).
+        ``log_times_ns``: the ticks' :meth:`log_times`, where the caller has them."""
+        rows = np.ascontiguousarray(rows, dtype=np.float64)
+        compute_s = np.ascontiguousarray(compute_s, dtype=np.float64)
+        m = rows.shape[0]
+        if rows.ndim != 2 or rows.shape[1] != self.row_size or np.shape(compute_s) != (m,):
+            raise ValueError(
+                f"tick rows of {self.row_size} float64 values and one compute time each, "
+                f"got {np.shape(rows)} and {np.shape(compute_s)}"
+            )
+        mc, cap, pair, done = self._mcap, self._block.shape[0], self._pair, 0
+        ts = self.log_times(k0, k0 + m, period_s) if log_times_ns is None else log_times_ns
+        if np.shape(ts) != (m,):
+            raise ValueError(f"{m} tick rows, {np.shape(ts)} log times")
+        while done < m:
+            i = self._fill
+            # The rows until write_row's next flush: the chunk is full, or the block is.
+            full = max(i + 1, -(-(mc.chunk_size - len(mc.chunk)) // pair))
+            take = min(full, cap) - i
+            take = min(take, m - done)
+            _stage_ticks(
+                self._rows_blk, self._ints, self._flts, i, rows, compute_s, ts, done, take, k0 + done,
+                float(period_s),
+            )  # fmt: skip
+            self.last_time_ns = int(ts[done + take - 1])
+            self._fill = i + take
+            done += take
+            self.samples += take
+            self._next_k = k0 + done
+            if len(mc.chunk) + self._fill * pair >= mc.chunk_size:
+                mc.finish_chunk()
+            elif self._fill == cap:
+                self._flush_ticks()
+
     def _flush_ticks(self) -> None:
         """The stored ticks into the chunk: their records filled column by column, then
         their message index entries (the chunk's ``before_finish``)."""
         c = self._fill
         if not c:
             return
-        b, rows, n = self._block[:c], self._rows_blk[:c], self.n
-        ints = np.array(self._ints, dtype=np.int64)  # k, log time, overrun
-        flts = np.array(self._flts, dtype=np.float64)  # t, period, compute, age
-        self._ints.clear()
-        self._flts.clear()
-        k, ts = ints[:, 0], ints[:, 1]
-        b["seq"] = b["seq2"] = k & 0xFFFFFFFF
-        b["lt"] = b["pt"] = b["lt2"] = b["pt2"] = ts
-        b["k"], b["t"] = k, flts[:, 0]
-        b["row"] = rows
-        b["period"], b["compute"], b["age"] = flts[:, 1], flts[:, 2], flts[:, 3]
-        b["overrun"] = ints[:, 2]
-        b["sec"], b["nsec"] = np.divmod(ts, 1_000_000_000)
-        # JointState: position x, velocity xdot, effort tau (the rows of joint_signals)
-        t = self._tau_row * n
-        b["pos"], b["vel"], b["eff"] = rows[:, :n], rows[:, n : 2 * n], rows[:, t : t + n]
+        out, ints, ib, fb, rb, at, n8, tau = self._bytes
+        _fill_ticks(out, c, ints, ib, fb, rb, at, n8, tau)
+        ts = ints[:c, 1]
         chunk = self._mcap.chunk
         off = len(chunk) + np.arange(c, dtype=np.int64) * self._pair
-        chunk += b.tobytes()
+        chunk += out[:c].data
         self._idx_tick += np.column_stack([ts, off]).ravel().tolist()
         self._idx_js += np.column_stack([ts, off + self._tick_record]).ravel().tolist()
         self._fill = 0
@@ -654,6 +805,20 @@ class LogWriter:
         if self._closed:
             raise ValueError("log already finished")
         self._mcap.add(channel, int(log_time_ns), sequence & 0xFFFFFFFF, payload)
+
+    def write_raws(
+        self, channels: Sequence[int], log_time_ns: int, payloads: Sequence[Any], sequence: int = 0
+    ) -> None:
+        """:meth:`write_raw` of one message per channel at one time (a tick's topics)."""
+        if self._closed:
+            raise ValueError("log already finished")
+        self._mcap.add_group(channels, int(log_time_ns), sequence & 0xFFFFFFFF, payloads)
+
+    def log_times(self, k0: int, k1: int, period_s: float) -> NDArray[np.int64]:
+        """The log times (ns) :meth:`write_rows` gives ticks ``k0 ... k1 - 1``: ``t = k * period_s``
+        in ns, rounded half to even as :meth:`write_row` rounds it."""
+        t = np.arange(k0, k1, dtype=np.int64) * float(period_s)
+        return self._start_ns + np.rint(t * 1e9).astype(np.int64)
 
     def add_topic(self, topic: str, schema_name: str, msgdef: str) -> Any:
         """:meth:`add_channel` for a ros2msg/CDR topic, returning its

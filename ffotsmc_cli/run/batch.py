@@ -61,10 +61,13 @@ Wall-clock plants and the other engines keep the per-run path.
 
 The simulations that tick compiled do so in one kernel call per tick and
 controller type (:func:`_ticks`, over a numba typed List of their states), which
-also reads the batch's state and writes its torques; the per-tick records of
-those that log, and the generic ticks, are Python calls per simulation. All of it
-runs in this process's thread; only the physics runs on the batch's threads. The
-numbers are in ``benchmarks/bench_batch.py``.
+also reads the batch's state, writes its torques and copies each tick's log row
+into the simulation's block of rows. Every ``ROWS_BLOCK`` ticks (and at its end) a
+simulation's block goes to its log in one ``LogWriter.write_rows`` per tick with
+Foxglove topics (:meth:`_Sim.write_rows`), the same bytes as the single run's
+records written tick by tick; where something follows each record (a live view)
+the records are written tick by tick. The generic ticks are Python calls per
+simulation. The numbers are in ``benchmarks/bench_batch.py``.
 """
 
 from __future__ import annotations
@@ -106,6 +109,8 @@ from ffotsmc_cli.run.setup import (
 
 #: The ``plant.type`` whose runs batch.
 BATCH_PLANT = "mujoco"
+#: Ticks whose log rows a simulation holds before they are written (``_Sim.write_rows``).
+ROWS_BLOCK = 240
 
 
 @dataclass(frozen=True)
@@ -180,8 +185,9 @@ def _ticks(
     :meth:`_Sim.kernel_item`): the state the batch reached (joint positions, and the
     end effector as ``MuJoCoArm._advance`` computes it: body position, plus the
     rotated offset summed in ``matvec``'s order), ``run/lockstep.py``'s ``_arm_tick``, and the
-    joint torque into the batch's ``qfrc_applied``. A tick that ends its run leaves
-    its code in ``bad`` and no torque; returns how many did."""
+    joint torque into the batch's ``qfrc_applied``, and the tick's log row into the
+    simulation's block of rows where it logs in blocks. A tick that ends its run
+    leaves its code in ``bad`` and no torque; returns how many did."""
     nbad = 0
     for item in items:
         i = item[12]
@@ -206,6 +212,12 @@ def _ticks(
             tau = sig[item[8]]
             for j in range(n):
                 taus[k, j] = tau[j]
+        rows = item[19]
+        if rows.shape[0] > 0:  # the tick's log row, written in blocks (_Sim.write_rows)
+            row, dst = item[18], rows[k % rows.shape[0]]
+            for j in range(row.shape[0]):
+                dst[j] = row[j]
+            item[20][0] = k + 1
         if b:
             bad[i] = b
             nbad += 1
@@ -297,6 +309,13 @@ class _Sim:
             self.compiled = self._perturbed_parts()
         #: The applied torque of every tick, where the kernel records it for the metrics.
         self.taus = np.zeros((0, n))
+        #: The log rows of the last ticks (a ring of ROWS_BLOCK), where the kernel writes
+        #: them for :meth:`write_rows`; ``_rows_to[0]`` is one past the last one and
+        #: ``_written`` the ticks written to the log, ``_compute`` the ticks' compute times.
+        self.rows = np.zeros((0, 0))
+        self._rows_to = np.zeros(1, dtype=np.int64)
+        self._written = 0
+        self._compute: np.ndarray | None = None
         if self.compiled is not None:
             self._init_compiled()
             if self.metrics and not log_ticks:
@@ -354,6 +373,9 @@ class _Sim:
         names = s.writer.joint_signals
         self._e_row, self._tau_row = names.index("e"), names.index("tau")
         self._sensors, self._drive = plain(arm.sensors), plain(arm.drive)
+        if self.log_ticks and s.view is None:  # no live view to feed tick by tick: blocks
+            self.rows = np.empty((ROWS_BLOCK, s.writer.row_size))
+            self._x_at, self._ee_at = names.index("x") * self.n, len(names) * self.n
         if self._pert is None:  # nothing to add: the single run's tick, step for step
             self._pert = plain(no_perturbation(self.n))
 
@@ -363,11 +385,50 @@ class _Sim:
         return (
             self._sensors, self._check, self._drive, self._pert, s.ref3, self._ee_ref, s.row_signals,
             self._e_row, self._tau_row, s.row_ee, s.row_ee_d, self._ctrl, i, self._ee_body,
-            np.asarray(self._off, dtype=np.float64), self._has_offset, self._ee_buf, self.taus,
+            np.asarray(self._off, dtype=np.float64), self._has_offset, self._ee_buf, self.taus, s.row,
+            self.rows, self._rows_to,
         )  # fmt: skip
 
+    def write_rows(self) -> None:
+        """The records of the ticks the kernel has put in :attr:`rows` since the last
+        call: what ``run/lockstep.py``'s ``_compiled_ticks`` writes tick by tick (the
+        tick records, and the log's Foxglove topics after their ticks), in the same
+        order through ``LogWriter.write_rows``, so the same bytes. Called every
+        ROWS_BLOCK ticks and at the end; ticks that fail to be written are not
+        written again."""
+        k0, k1 = self._written, int(self._rows_to[0])
+        if k1 <= k0 or self._compute is None:
+            return
+        self._written = k1
+        s, j0, n = self.session, k0 - k0 % ROWS_BLOCK, self.n
+        rows, compute, w, h = self.rows, self._compute, s.writer, s.h
+        topics = s.topics
+        if topics is None:
+            w.write_rows(k0, rows[k0 - j0 : k1 - j0], h, compute[k0 - j0 : k1 - j0])
+            return
+        # Tick by tick, a tick's topics follow its record: the records up to each tick
+        # with topics, then its messages (all of the block's made in one call).
+        every = topics.every
+        ticks = np.arange(-(-k0 // every) * every, k1, every)
+        times = w.log_times(k0, k1, h)
+        stamps = times[ticks - k0]
+        at = rows[ticks - j0]
+        ee = ee_d = None
+        if s.ref_ee is not None:
+            ee, ee_d = at[:, self._ee_at : self._ee_at + 3], s.ref_ee[ticks]
+        msgs = topics.arm.ticks(stamps, at[:, self._x_at : self._x_at + n], s.ref_x[ticks], ee, ee_d)
+        k = k0
+        for t, ts, m in zip(ticks.tolist(), stamps.tolist(), msgs, strict=True):
+            a, b = k - j0, t + 1 - j0
+            w.write_rows(k, rows[a:b], h, compute[a:b], times[k - k0 : t + 1 - k0])
+            topics.write(t, ts, m)
+            k = t + 1
+        if k < k1:
+            w.write_rows(k, rows[k - j0 : k1 - j0], h, compute[k - j0 : k1 - j0], times[k - k0 :])
+
     def logged(self, k: int, compute: float) -> None:
-        """The record of compiled tick k (``run/lockstep.py``'s ``_compiled_ticks``)."""
+        """The record of compiled tick k (``run/lockstep.py``'s ``_compiled_ticks``), where
+        something follows each record (the log's topics): tick by tick."""
         s, h = self.session, self.session.h
         sig = s.row_signals
         s.writer.write_row(k, k * h, s.row, h, compute, 0.0, False)
@@ -523,6 +584,10 @@ def run_batch(
                 if sim.status is None and sim.error is None:
                     sim.status = "interrupted"
                     sim.reason = sim.reason or f"KeyboardInterrupt after {sim.done} samples"
+                try:  # the records still in its block, before its end
+                    sim.write_rows()
+                except Exception as exc:  # noqa: BLE001 - its log failed: it crashed
+                    sim.error = sim.error or exc
                 try:
                     out[i] = sim.finish() if sim.error is None else _crashed(sim)
                 except Exception as exc:  # noqa: BLE001 - its log could not be closed
@@ -677,7 +742,11 @@ def _step_group(
                 kinds[key] = _items_of(item)
     groups = list(kinds.values())
     compiled = [i for i, s in enumerate(sims) if s.compiled is not None]
-    logged = [i for i in compiled if sims[i].log_ticks]
+    logged = [i for i in compiled if sims[i].log_ticks and not sims[i].rows.shape[0]]  # tick by tick
+    blocks = [i for i in compiled if sims[i].rows.shape[0]]
+    compute_s = np.zeros(ROWS_BLOCK)
+    for i in blocks:
+        sims[i]._compute = compute_s
     generic = [i for i, s in enumerate(sims) if s.compiled is None]
     active = np.ones(nsim, dtype=np.uint8)
     bad = np.zeros(nsim, dtype=np.int64)
@@ -716,6 +785,16 @@ def _step_group(
         for items in groups:
             nbad += _ticks(k, items, active, bad, qpos, xpos, xmat, qfrc)
         compute = (perf() - c0) / max(1, len(compiled))  # each simulation's share
+        compute_s[k % ROWS_BLOCK] = compute
+        if (k + 1) % ROWS_BLOCK == 0:
+            for i in blocks:
+                if active[i]:
+                    try:
+                        sims[i].write_rows()
+                    except Exception as exc:  # noqa: BLE001 - this run's log failed; the others go on
+                        sims[i].error = exc
+                        bad[i] = 0
+                        end(i, k)
         for i in logged:
             if active[i]:
                 try:

@@ -160,6 +160,7 @@ KERNEL_MODULES = (
     "ffotsmc_cli.run.safety",
     "ffotsmc_cli.run.lockstep",
     "ffotsmc_cli.logs.schema",
+    "ffotsmc_cli.logs.writer",
     "ffotsmc_cli.viewer.urdf_kinematics",
     "ffotsmc_cli.viewer.foxglove_topics",
 )

@@ -147,6 +147,34 @@ def _fill_arm_messages(
     return True
 
 
+@kernel
+def _fill_arm_block(
+    xs: NDArray[np.float64],
+    ees: NDArray[np.float64],
+    ee_ds: NDArray[np.float64],
+    secs: NDArray[np.int64],
+    nsecs: NDArray[np.int64],
+    fast: tuple,
+    templates: tuple,
+    out: tuple,
+    ok: NDArray[np.bool_],
+) -> None:
+    """:func:`_fill_arm_messages` for each row j of ``xs``, ``ees``, ``ee_ds`` at stamp
+    (``secs[j]``, ``nsecs[j]``), each tick's three messages copied from ``templates``
+    (the bytes the fill wrote) into row j of the three arrays of ``out``; ``ok[j]``
+    False where the fill wrote nothing (not finite)."""
+    a0, a1, xyz, tf_f64, vidx, tf_u32, sidx, actual, desired = fast
+    for j in range(xs.shape[0]):
+        ok[j] = _fill_arm_messages(
+            xs[j], ees[j], ee_ds[j], a0, a1, xyz, tf_f64, vidx, tf_u32, sidx, actual, desired, secs[j],
+            nsecs[j],
+        )  # fmt: skip
+        if ok[j]:
+            out[0][j] = templates[0]
+            out[1][j] = templates[1]
+            out[2][j] = templates[2]
+
+
 class ArmMessages:
     """The CDR messages of :data:`ARM_TOPICS` for one arm: what the log writes and the
     live Foxglove server (``foxglove_live.py``) sends, from the same encoders."""
@@ -161,6 +189,9 @@ class ArmMessages:
         self._pa, self._pd = PointStampedEncoder(kin.model.root), PointStampedEncoder(kin.model.root)
         points = (self._pa.views(), self._pd.views())
         self._fast = None if parts is None else (*parts, *self._tf.slots(), *points)
+        #: The three templates as bytes, for the block of ticks (:meth:`ticks`).
+        buffers = (self._tf.buffer, self._pa.buffer, self._pd.buffer)
+        self._templates = tuple(np.frombuffer(b, dtype=np.uint8) for b in buffers)
         static = kin.static_transforms()
         self._static = TFMessageEncoder([(p, c) for p, c, _t, _r in static])
         self._static_t = [t for *_x, t, _r in static]
@@ -196,12 +227,48 @@ class ArmMessages:
             ee_d = kin.end_effector(x_d)
         return self._tf.encode(stamp_ns, trans, rot), pt.encode(stamp_ns, ee), pt.encode(stamp_ns, ee_d)
 
+    def ticks(
+        self,
+        stamps_ns: NDArray[np.int64],
+        xs: NDArray[np.float64],
+        x_ds: NDArray[np.float64],
+        ees: NDArray[np.float64] | None,
+        ee_ds: NDArray[np.float64] | None,
+    ) -> list[tuple[Any, Any, Any] | None]:
+        """:meth:`tick` of each row (stamp, x, x_d, ee, ee_d), the same bytes, the compiled
+        fills of a whole block in one call (a lock-step batch's log, ``run/batch.py``)."""
+        m = len(stamps_ns)
+        if self._fast is None or ees is None or ee_ds is None or m == 0:
+            return [self.tick(int(stamps_ns[j]), xs[j], x_ds[j], None if ees is None else ees[j],
+                              None if ee_ds is None else ee_ds[j]) for j in range(m)]  # fmt: skip
+        secs, nsecs = np.divmod(stamps_ns, 1_000_000_000)
+        out = tuple(np.empty((m, len(t)), dtype=np.uint8) for t in self._templates)
+        ok = np.zeros(m, dtype=np.bool_)
+        fast = self._fast
+        _fill_arm_block(
+            np.ascontiguousarray(xs), np.ascontiguousarray(ees), np.ascontiguousarray(ee_ds),
+            secs & 0xFFFFFFFF, nsecs, fast, self._templates, out, ok,
+        )  # fmt: skip
+        tf, pa, pd = out
+        return [
+            (tf[j].data, pa[j].data, pd[j].data) if ok[j]
+            else self.tick(int(stamps_ns[j]), xs[j], x_ds[j], ees[j], ee_ds[j])
+            for j in range(m)
+        ]  # fmt: skip
+
 
 @warm_up_with
 def _warm_up() -> None:
     tf, pa, pd = TFMessageEncoder([("a", "b")]), PointStampedEncoder("a"), PointStampedEncoder("a")
     one, z3, points = np.ones((1, 4)), np.zeros(3), (pa.views(), pd.views())
     _fill_arm_messages(np.zeros(1), z3, z3.copy(), one, one, np.zeros((1, 3)), *tf.slots(), *points, 1, 2)
+    templates = tuple(np.frombuffer(b, dtype=np.uint8) for b in (tf.buffer, pa.buffer, pd.buffer))
+    out = tuple(np.empty((1, len(t)), dtype=np.uint8) for t in templates)
+    z = np.zeros((1, 3))
+    _fill_arm_block(
+        np.zeros((1, 1)), z, z.copy(), np.ones(1, np.int64), np.ones(1, np.int64),
+        (one, one, np.zeros((1, 3)), *tf.slots(), *points), templates, out, np.zeros(1, np.bool_),
+    )  # fmt: skip
 
 
 class FoxgloveTopics:
@@ -228,13 +295,15 @@ class FoxgloveTopics:
         """After the writer wrote tick ``k``: its transforms, every ``every``-th tick."""
         if k % self.every:
             return
-        w = self.writer
-        ts = w.last_time_ns
-        msgs = self.arm.tick(ts, x, x_d, ee, ee_d)
+        ts = self.writer.last_time_ns
+        self.write(k, ts, self.arm.tick(ts, x, x_d, ee, ee_d))
+
+    def write(self, k: int, stamp_ns: int, msgs: tuple[Any, Any, Any] | None) -> None:
+        """Tick ``k``'s messages (:meth:`ArmMessages.tick`, or one of :meth:`ArmMessages.ticks`)
+        at its log time, right after its record; nothing where there are none."""
         if msgs is None:
             return
-        for cid, payload in zip(self._cids, msgs, strict=True):
-            w.write_raw(cid, ts, payload, k)
+        self.writer.write_raws(self._cids, stamp_ns, msgs, k)
         self.messages += 3
 
 
