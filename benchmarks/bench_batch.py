@@ -12,7 +12,9 @@ simulation-tick = wall / (N x ticks):
 * bare ``Batch``: the same model, N simulations, two sub-steps per tick, with a
   trivial compiled PD law over (N, 7) writing ``qfrc_applied`` between steps,
   holding the start pose (no sensors, controller, check or log): the engine's
-  cost for arms held still;
+  cost for arms held still; and the same law tracking the task's reference
+  (its target the reference of each tick): the engine's cost for arms that make
+  the task's motion, the bare loop of this task;
 * the study's physics alone: the same N simulations (their own perturbed models
   and starts) stepped with the torques their runs applied, read from their logs,
   no controller: the engine's cost for this study's motion, which is more than
@@ -108,8 +110,9 @@ def _pd(
             out[i, j] = kp[j] * (target[j] - qpos[i, j]) - kd[j] * qvel[i, j]
 
 
-def bare_batch(nsim: int, threads: int, ticks: int) -> float:
-    """Wall time of ``ticks`` ticks of N simulations under the PD law (s)."""
+def bare_batch(nsim: int, threads: int, ticks: int, track: bool = False) -> float:
+    """Wall time of ``ticks`` ticks of N simulations under the PD law (s): holding the
+    start pose, or with ``track`` following the task's reference."""
     import mujoco
     from mujoco.batch import Batch
 
@@ -126,13 +129,20 @@ def bare_batch(nsim: int, threads: int, ticks: int) -> float:
     qpos, qvel, qfrc = b.bind("qpos"), b.bind("qvel"), b.bind("qfrc_applied")
     b.bind("xpos")  # the end effector, as the runs read it
     target = arm.true_state()[0].copy()
+    targets = np.broadcast_to(target, (ticks, n))
+    if track:
+        from ffotsmc_cli.run.setup import make_trajectory, planned_samples, sample_reference
+
+        traj = make_trajectory(exp)
+        targets = sample_reference(traj, planned_samples(exp, traj), exp.run.sample_time_s)[0][:ticks]
     kp, kd = np.full(n, 400.0), np.full(n, 40.0)
     tau = np.zeros((nsim, n))
-    _pd(qpos[:, :n], qvel[:, :n], target, kp, kd, tau)  # compiled before the clock starts
+    targets = np.ascontiguousarray(targets)
+    _pd(qpos[:, :n], qvel[:, :n], targets[0], kp, kd, tau)  # compiled before the clock starts
     substeps = arm.substeps
     t0 = time.perf_counter()
-    for _ in range(ticks):
-        _pd(qpos[:, :n], qvel[:, :n], target, kp, kd, tau)
+    for k in range(ticks):
+        _pd(qpos[:, :n], qvel[:, :n], targets[k], kp, kd, tau)
         qfrc[:, :n] = tau
         b.step(None, substeps, vel)
     return time.perf_counter() - t0
@@ -255,6 +265,10 @@ def main() -> None:
         warm_up_for(exp)
         for th in (int(x) for x in a.threads.split(",")):
             rows.append((f"bare `Batch` + compiled PD, {th} thread(s)", bare_batch(nsim, th, ticks), nsim))
+            rows.append(
+                (f"bare `Batch` + compiled PD tracking the task's reference, {th} thread(s)",
+                 bare_batch(nsim, th, ticks, track=True), nsim)
+            )  # fmt: skip
             rows.append(
                 (f"the study's physics alone (logged torques replayed), {th} thread(s)",
                  replay_physics(spec, th, tmp), nsim)

@@ -407,27 +407,26 @@ class _ChunkedMcap:
 
         if self.before_finish is not None:
             self.before_finish()
-        records = bytes(self.chunk)
-        if not records:
+        if not self.chunk:
             return
-        t0 = t1 = None
-        for entries in self.index.values():
-            if entries:
-                ts = entries[0::2]
-                lo, hi = min(ts), max(ts)
-                t0 = lo if t0 is None else min(t0, lo)
-                t1 = hi if t1 is None else max(t1, hi)
-        if t0 is None or t1 is None:  # records without index entries: never written by add()/write()
+        # Each channel's index entries (log time, offset, ...) as an array: its times'
+        # range, and the bytes of its message index below.
+        arrays = {cid: np.asarray(e, dtype="<u8") for cid, e in self.index.items() if e}
+        if not arrays:  # records without index entries: never written by add()/write()
             raise RuntimeError("log chunk holds records but no message index entries")
-        compressed = _compress(records)
+        t0 = min(int(a[0::2].min()) for a in arrays.values())
+        t1 = max(int(a[0::2].max()) for a in arrays.values())
+        with memoryview(self.chunk) as records:  # no copy of the chunk
+            compressed = _compress(records)
+            crc, size = zlib.crc32(records), len(records)
         start, length = self._emit(
             Chunk(
                 compression=CHUNK_COMPRESSION,
                 data=compressed,
                 message_start_time=t0,
                 message_end_time=t1,
-                uncompressed_crc=zlib.crc32(records),
-                uncompressed_size=len(records),
+                uncompressed_crc=crc,
+                uncompressed_size=size,
             )
         )
         offsets: dict[int, int] = {}
@@ -437,7 +436,7 @@ class _ChunkedMcap:
         for cid, entries in self.index.items():
             if not entries:
                 continue
-            body = np.asarray(entries, dtype="<u8").tobytes()
+            body = arrays[cid].tobytes()
             offsets[cid] = pos
             part = _MSG_INDEX_HEAD.pack(0x07, 6 + len(body), cid, len(body)) + body
             parts.append(part)
@@ -461,7 +460,7 @@ class _ChunkedMcap:
                 message_index_length=len(index_bytes),
                 compression=CHUNK_COMPRESSION,
                 compressed_size=len(compressed),
-                uncompressed_size=len(records),
+                uncompressed_size=size,
             )
         )
         self._t0 = t0 if self._t0 is None else min(self._t0, t0)
