@@ -17,8 +17,11 @@ simulation-tick = wall / (N x ticks):
   the task's motion, the bare loop of this task;
 * the study's physics alone: the same N simulations (their own perturbed models
   and starts) stepped with the torques their runs applied, read from their logs,
-  no controller: the engine's cost for this study's motion, which is more than
-  for arms held still (its friction rows are active while the joints move);
+  no controller: the engine's cost for this study's torques;
+* the constraint solver's mean iterations (``solver_niter`` after the last
+  sub-step of each tick, untimed passes) under the bare loop that tracks the
+  reference and under the study's own torques: what makes the engine's share
+  of the study dearer than the bare loop's;
 * ``run_batch``: the N runs in one batch in this process (the rows' path of a
   sweep without kept logs: no per-tick records), loop wall as the runs report it,
   and start to end (set-up of the N sessions included);
@@ -110,9 +113,10 @@ def _pd(
             out[i, j] = kp[j] * (target[j] - qpos[i, j]) - kd[j] * qvel[i, j]
 
 
-def bare_batch(nsim: int, threads: int, ticks: int, track: bool = False) -> float:
+def bare_batch(nsim: int, threads: int, ticks: int, track: bool = False, count: bool = False) -> float:
     """Wall time of ``ticks`` ticks of N simulations under the PD law (s): holding the
-    start pose, or with ``track`` following the task's reference."""
+    start pose, or with ``track`` following the task's reference. With ``count``, untimed:
+    the constraint solver's mean iterations in the last sub-step of a tick."""
     import mujoco
     from mujoco.batch import Batch
 
@@ -140,12 +144,15 @@ def bare_batch(nsim: int, threads: int, ticks: int, track: bool = False) -> floa
     targets = np.ascontiguousarray(targets)
     _pd(qpos[:, :n], qvel[:, :n], targets[0], kp, kd, tau)  # compiled before the clock starts
     substeps = arm.substeps
+    niter, its = b.bind("solver_niter"), 0
     t0 = time.perf_counter()
     for k in range(ticks):
         _pd(qpos[:, :n], qvel[:, :n], targets[k], kp, kd, tau)
         qfrc[:, :n] = tau
         b.step(None, substeps, vel)
-    return time.perf_counter() - t0
+        if count:
+            its += int(niter[:, 0].sum())
+    return its / (ticks * nsim) if count else time.perf_counter() - t0
 
 
 def study_batch(spec: Path, threads: int) -> tuple[float, float, int]:
@@ -177,13 +184,14 @@ def study_runs(spec: Path, folder: Path, log_ticks: bool) -> list:
     return runs
 
 
-def replay_physics(spec: Path, threads: int, tmp: Path) -> float:
+def replay_physics(spec: Path, threads: int, tmp: Path, count: bool = False) -> float:
     """The engine's share of the same study: the N runs once with their logs (untimed),
     then the same N simulations (each its own perturbed model and start, as the runs
     had them) stepped in ``threads`` one-thread batches side by side with no
     controller at all, each tick's joint torque read from its log (the torque the
     drive applied: no external torque in this study). The same physics on the same
-    states, so its wall time is what the engine alone costs this study."""
+    states, so its wall time is what the engine alone costs this study. With
+    ``count``, untimed: the solver's mean iterations, as :func:`bare_batch` counts them."""
     import threading
 
     import mujoco
@@ -201,7 +209,7 @@ def replay_physics(spec: Path, threads: int, tmp: Path) -> float:
     arms = [_arm_of(s.plant) for s in sessions]
     n, ticks, substeps = arms[0].n_joints, taus[0].shape[0], arms[0].substeps
     vel = mujoco.mjtStage.mjSTAGE_VEL
-    walls = []
+    walls, its = [], []
 
     def part(ids: list[int]) -> None:
         b = Batch(arms[ids[0]].model, len(ids), 1, persistent=True)
@@ -209,14 +217,17 @@ def replay_physics(spec: Path, threads: int, tmp: Path) -> float:
         for j, i in enumerate(ids):
             mujoco.mj_getState(arms[i].model, arms[i].data, b.state[j], mujoco.mjtState.mjSTATE_INTEGRATION)
         b.forward(None, vel)
-        qfrc = b.bind("qfrc_applied")
+        qfrc, niter, total = b.bind("qfrc_applied"), b.bind("solver_niter"), 0
         tau = np.stack([taus[i] for i in ids], axis=1)  # (ticks, nsim, n)
         t0 = time.perf_counter()
         for k in range(ticks):
             qfrc[:, :n] = tau[k]
             b.step(None, substeps, vel)
+            if count:
+                total += int(niter[:, 0].sum())
         walls.append(time.perf_counter() - t0)
-        del qfrc, b
+        its.append(total)
+        del qfrc, niter, b
 
     workers = [threading.Thread(target=part, args=(g,)) for g in split([ticks] * len(arms), threads)]
     for w in workers:
@@ -226,7 +237,7 @@ def replay_physics(spec: Path, threads: int, tmp: Path) -> float:
     for s in sessions:
         s.finish("completed", "")
         s.plant.close()
-    return max(walls)
+    return sum(its) / (ticks * len(arms)) if count else max(walls)
 
 
 def study_sweep(spec: Path, tmp: Path, batch: int | None, jobs: int) -> tuple[float, int]:
@@ -276,6 +287,7 @@ def main() -> None:
             loop, total, n = study_batch(spec, th)
             rows.append((f"`run_batch`, {th} thread(s): the loop", loop, n))
             rows.append((f"`run_batch`, {th} thread(s): set-up included", total, n))
+        iterations = (bare_batch(nsim, 2, ticks, track=True, count=True), replay_physics(spec, 2, tmp, count=True))
         wall, n = study_sweep(spec, tmp, None, 2)
         rows.append(("`sweep`, local pool, 2 workers, batches (default)", wall, n))
         wall, n = study_sweep(spec, tmp, 1, 2)
@@ -304,6 +316,10 @@ def main() -> None:
     print("|---|---|---|---|")
     for what, wall, n in rows:
         print(f"| {what} | {wall:.2f} | {wall / (n * ticks) * 1e6:.1f} | {n * a.duration / wall:.0f}x |")
+    print(
+        f"\nMuJoCo's constraint solver, mean iterations in the last sub-step of a tick: {iterations[0]:.2f} "
+        f"for the bare loop tracking the reference, {iterations[1]:.2f} for the study's own torques"
+    )
     if cli_rows:
         print("\n| process, start to exit | wall s |")
         print("|---|---|")
