@@ -329,6 +329,8 @@ def test_a_signal_ends_every_run_of_a_batched_compare_with_its_log_closed(tmp_pa
     ends = [read_log(p) for p in logs]
     assert all(log.status == "interrupted" and log.end["reason"].startswith(sig.name) for log in ends)
     assert all(log.samples > 0 for log in ends)
+    # every tick the run made is in its log, those its block held back at the stop too
+    assert all(log.samples == int(log.end["reason"].split(" after ")[1].split()[0]) for log in ends)
     if jobs == 1:
         assert ends[0].samples == ends[1].samples
 
