@@ -381,18 +381,13 @@ class _ChunkedMcap:
 
     def add(self, channel_id: int, log_time: int, sequence: int, data: bytes) -> None:
         """Append one message of a topic other than the ticks (``write_raw``, ``add_topic``)."""
-        chunk = self.chunk
-        self.index[channel_id] += (log_time, len(chunk))
-        chunk += _MSG_HEAD.pack(0x05, 22 + len(data), channel_id, sequence, log_time, log_time)
-        chunk += data
-        if len(chunk) + self.pending_bytes() >= self.chunk_size:
-            self.finish_chunk()
+        self.add_group((channel_id,), log_time, sequence, (data,))
 
     def add_group(
         self, channel_ids: Sequence[int], log_time: int, sequence: int, data: Sequence[Any]
     ) -> None:
-        """Append messages of one time, one per channel, as :meth:`add` does, the chunk
-        finished (if full) after the last."""
+        """Append messages of one time, one per channel (their records and index entries),
+        the chunk finished after the last if it is full."""
         chunk, index, head = self.chunk, self.index, _MSG_HEAD.pack
         for cid, payload in zip(channel_ids, data, strict=True):
             index[cid] += (log_time, len(chunk))
@@ -431,21 +426,17 @@ class _ChunkedMcap:
         )
         offsets: dict[int, int] = {}
         parts = []
-        counted: list[tuple[int, int]] = []
         pos = self._out.tell()
-        for cid, entries in self.index.items():
-            if not entries:
-                continue
-            body = arrays[cid].tobytes()
+        for cid, a in arrays.items():
+            body = a.tobytes()
             offsets[cid] = pos
             part = _MSG_INDEX_HEAD.pack(0x07, 6 + len(body), cid, len(body)) + body
             parts.append(part)
             pos += len(part)
-            counted.append((cid, len(entries) // 2))
         # The chunk is on disk: forget it (in place, the writer holds references to
         # these lists), then write its indexes, which only help seeking.
-        for cid, count in counted:
-            self._counts[cid] += count
+        for cid, a in arrays.items():
+            self._counts[cid] += len(a) // 2
             self.index[cid].clear()
         self.chunk.clear()
         index_bytes = b"".join(parts)
@@ -600,7 +591,6 @@ class LogWriter:
         # (write_row, write_rows); the records of the stored ticks are filled field by
         # field in one compiled call (_flush_ticks, _fill_ticks), and every constant
         # byte is in place from the start.
-        self._row_bytes = 8 * self.row_size
         self._tau_row = self.joint_signals.index("tau")
         self._block_dtype = _tick_dtype(n, self.row_size, self._js)
         tick_len = 4 + self.dtype.itemsize
@@ -758,8 +748,9 @@ class LogWriter:
                 self._flush_ticks()
 
     def _flush_ticks(self) -> None:
-        """The stored ticks into the chunk: their records filled column by column, then
-        their message index entries (the chunk's ``before_finish``)."""
+        """The stored ticks into the chunk: their records filled in one compiled call
+        (:func:`_fill_ticks`), then their message index entries (the chunk's
+        ``before_finish``)."""
         c = self._fill
         if not c:
             return

@@ -65,9 +65,8 @@ also reads the batch's state, writes its torques and copies each tick's log row
 into the simulation's block of rows. Every ``ROWS_BLOCK`` ticks (and at its end) a
 simulation's block goes to its log in one ``LogWriter.write_rows`` per tick with
 Foxglove topics (:meth:`_Sim.write_rows`), the same bytes as the single run's
-records written tick by tick; where something follows each record (a live view)
-the records are written tick by tick. The generic ticks are Python calls per
-simulation. The numbers are in ``benchmarks/bench_batch.py``.
+records written tick by tick. The generic ticks are Python calls per simulation.
+The numbers are in ``benchmarks/bench_batch.py``.
 """
 
 from __future__ import annotations
@@ -373,7 +372,7 @@ class _Sim:
         names = s.writer.joint_signals
         self._e_row, self._tau_row = names.index("e"), names.index("tau")
         self._sensors, self._drive = plain(arm.sensors), plain(arm.drive)
-        if self.log_ticks and s.view is None:  # no live view to feed tick by tick: blocks
+        if self.log_ticks:  # in blocks (a batch has no live view to feed tick by tick)
             self.rows = np.empty((ROWS_BLOCK, s.writer.row_size))
             self._x_at, self._ee_at = names.index("x") * self.n, len(names) * self.n
         if self._pert is None:  # nothing to add: the single run's tick, step for step
@@ -425,15 +424,6 @@ class _Sim:
             k = t + 1
         if k < k1:
             w.write_rows(k, rows[k - j0 : k1 - j0], h, compute[k - j0 : k1 - j0], times[k - k0 :])
-
-    def logged(self, k: int, compute: float) -> None:
-        """The record of compiled tick k (``run/lockstep.py``'s ``_compiled_ticks``), where
-        something follows each record (the log's topics): tick by tick."""
-        s, h = self.session, self.session.h
-        sig = s.row_signals
-        s.writer.write_row(k, k * h, s.row, h, compute, 0.0, False)
-        if s.after_tick is not None:
-            s.after_tick(k, sig[0], s.bound.diag, sig[self._tau_row], s.row_ee, h, compute, 0.0)
 
     def diverged(self, bad: int, k: int) -> None:
         sig = self.session.row_signals
@@ -742,7 +732,6 @@ def _step_group(
                 kinds[key] = _items_of(item)
     groups = list(kinds.values())
     compiled = [i for i, s in enumerate(sims) if s.compiled is not None]
-    logged = [i for i in compiled if sims[i].log_ticks and not sims[i].rows.shape[0]]  # tick by tick
     blocks = [i for i in compiled if sims[i].rows.shape[0]]
     compute_s = np.zeros(ROWS_BLOCK)
     for i in blocks:
@@ -795,14 +784,6 @@ def _step_group(
                         sims[i].error = exc
                         bad[i] = 0
                         end(i, k)
-        for i in logged:
-            if active[i]:
-                try:
-                    sims[i].logged(k, compute)
-                except Exception as exc:  # noqa: BLE001 - this run's log failed; the others go on
-                    sims[i].error = exc
-                    bad[i] = 0
-                    end(i, k)
         if nbad:
             for i in np.flatnonzero(bad).tolist():
                 code, bad[i] = int(bad[i]), 0
